@@ -1,0 +1,5 @@
+"""Env transforms and env factories."""
+
+from .novelty import IntrinsicRewardNorm, NoveltyTransform
+
+__all__ = ["IntrinsicRewardNorm", "NoveltyTransform"]

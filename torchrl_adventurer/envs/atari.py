@@ -1,0 +1,146 @@
+"""Atari (ale-py) environments in the RND / Machado et al. 2018 protocol.
+
+84 x 84 gray frames (area-averaged, no OpenCV or torchvision needed), a stack
+of the 4 newest frames, frameskip 4 inside ALE, sticky actions (p = 0.25 by
+default) and an episode cap. Montezuma's Revenge also reports its RAM cell
+``(room, x, y)`` for the exploration metrics.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["ATARI_GAMES", "AtariFrames", "make_atari_gym", "area_resize_matrix"]
+
+ATARI_GAMES = {
+    "montezuma": "ALE/MontezumaRevenge-v5",
+    "gravitar": "ALE/Gravitar-v5",
+    "solaris": "ALE/Solaris-v5",
+    "pong": "ALE/Pong-v5",
+    "breakout": "ALE/Breakout-v5",
+    "pitfall": "ALE/Pitfall-v5",
+}
+
+# Montezuma's Revenge RAM addresses (room number, player x, player y)
+MONTEZUMA_RAM_CELL = (3, 42, 43)
+
+
+def area_resize_matrix(n_in: int, n_out: int) -> np.ndarray:
+    """``[n_out, n_in]`` matrix averaging input cells by overlap (OpenCV's INTER_AREA)."""
+    m = np.zeros((n_out, n_in), dtype=np.float32)
+    scale = n_in / n_out
+    for i in range(n_out):
+        lo, hi = i * scale, (i + 1) * scale
+        for j in range(int(np.floor(lo)), min(int(np.ceil(hi)), n_in)):
+            m[i, j] = min(hi, j + 1) - max(lo, j)
+    return m / m.sum(1, keepdims=True)
+
+
+class AtariFrames(gym.Wrapper):
+    """Gray 84 x 84 frame stack over an ALE env created with ``obs_type="grayscale"``.
+
+    Observations are a dict: ``pixels`` (uint8, ``[stack, size, size]``, newest
+    frame last) and, when ``ram_cell`` is given, ``ram_cell`` (int64 ``[3]``,
+    the RAM bytes at those addresses, e.g. Montezuma's room, x, y).
+
+    Args:
+        env: an ALE gymnasium env with grayscale observations.
+
+    Keyword Args:
+        size: output side. Default: 84.
+        stack: number of stacked frames. Default: 4.
+        max_episode_steps: agent steps before truncation. Default: 4500
+            (18,000 frames at frameskip 4, as in RND).
+        ram_cell: RAM addresses reported as ``ram_cell``. Default: None.
+    """
+
+    def __init__(self, env: gym.Env, *, size: int = 84, stack: int = 4, max_episode_steps: int = 4500, ram_cell: tuple[int, ...] | None = None):
+        super().__init__(env)
+        h, w = env.observation_space.shape[:2]
+        if len(env.observation_space.shape) != 2:
+            raise ValueError(f"AtariFrames needs obs_type='grayscale' (an H x W screen), got shape {env.observation_space.shape}")
+        if max_episode_steps <= 0 or stack <= 0:
+            raise ValueError("max_episode_steps and stack must be positive")
+        self._rh = area_resize_matrix(h, size)
+        self._rw = area_resize_matrix(w, size).T.copy()
+        self.stack = stack
+        self.max_episode_steps = max_episode_steps
+        self.ram_cell = tuple(ram_cell) if ram_cell else None
+        spaces = {"pixels": gym.spaces.Box(0, 255, (stack, size, size), np.uint8)}
+        if self.ram_cell:
+            spaces["ram_cell"] = gym.spaces.Box(0, 255, (len(self.ram_cell),), np.int64)
+        self.observation_space = gym.spaces.Dict(spaces)
+        self._frames = np.zeros((stack, size, size), np.uint8)
+        self._t = 0
+
+    @property
+    def ale(self):
+        return self.env.unwrapped.ale
+
+    def _frame(self, screen: np.ndarray) -> np.ndarray:
+        out = self._rh @ screen.astype(np.float32) @ self._rw
+        return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+    def _obs(self) -> dict:
+        obs = {"pixels": self._frames.copy()}
+        if self.ram_cell:
+            ram = self.ale.getRAM()
+            obs["ram_cell"] = np.array([ram[a] for a in self.ram_cell], np.int64)
+        return obs
+
+    def reset(self, *, seed=None, options=None):
+        screen, info = self.env.reset(seed=seed, options=options)
+        self._frames[:] = self._frame(screen)
+        self._t = 0
+        return self._obs(), info
+
+    def step(self, action):
+        screen, reward, terminated, truncated, info = self.env.step(action)
+        self._frames[:-1] = self._frames[1:]
+        self._frames[-1] = self._frame(screen)
+        self._t += 1
+        truncated = truncated or self._t >= self.max_episode_steps
+        return self._obs(), reward, terminated, truncated, info
+
+    # ---- snapshots (the resettable premise): ALE state + what the wrapper adds
+    def snapshot(self) -> dict:
+        return {
+            "ale_state": self.ale.cloneState(include_rng=True),
+            "frames": self._frames.copy(),
+            "t": self._t,
+            "lives": self.ale.lives(),
+        }
+
+    def restore(self, state: dict) -> dict:
+        """Restore a :meth:`snapshot`; returns the observation of that state.
+
+        The ALE screen is stale right after ``restoreState``, so the frame
+        stack stored with the snapshot is what the agent sees.
+        """
+        self.ale.restoreState(state["ale_state"])
+        self._frames[:] = state["frames"]
+        self._t = int(state["t"])
+        unwrapped = self.env.unwrapped
+        if hasattr(unwrapped, "_lives"):  # gymnasium AtariEnv tracks lives for its info
+            unwrapped._lives = self.ale.lives()
+        return self._obs()
+
+
+def make_atari_gym(game: str, *, sticky_prob: float = 0.25, max_episode_steps: int = 4500, stack: int = 4, size: int = 84, seed: int | None = None) -> AtariFrames:
+    """Build a preprocessed ALE gymnasium env by short name (``montezuma``, ``gravitar``, ...) or ALE id."""
+    import ale_py
+
+    gym.register_envs(ale_py)
+    env_id = ATARI_GAMES.get(game, game)
+    if not env_id.startswith("ALE/"):
+        raise ValueError(f"unknown Atari game {game!r}; known: {', '.join(ATARI_GAMES)} or an 'ALE/...' id")
+    if not 0.0 <= sticky_prob < 1.0:
+        raise ValueError(f"sticky_prob must lie in [0, 1), got {sticky_prob}")
+    env = gym.make(env_id, obs_type="grayscale", frameskip=4, repeat_action_probability=sticky_prob, full_action_space=False, max_episode_steps=None)
+    # gym.make adds no TimeLimit for ALE ids when max_episode_steps=None; our wrapper caps
+    env = AtariFrames(env, size=size, stack=stack, max_episode_steps=max_episode_steps, ram_cell=MONTEZUMA_RAM_CELL if "Montezuma" in env_id else None)
+    if seed is not None:
+        env.reset(seed=seed)
+        env.action_space.seed(seed)
+    return env

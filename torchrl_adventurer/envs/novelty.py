@@ -1,0 +1,267 @@
+"""Env transforms that score novelty and turn it into an intrinsic reward."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data.tensor_specs import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from ..novelty.base import NoveltyEstimator
+
+__all__ = ["NoveltyTransform", "IntrinsicRewardNorm"]
+
+
+def _one_key(keys: Sequence[NestedKey] | None, default: NestedKey, what: str, cls: str) -> list[NestedKey]:
+    if keys is None:
+        return [default]
+    keys = list(keys)
+    if len(keys) != 1:
+        raise ValueError(f"{cls} takes exactly one {what}, got {keys}")
+    return keys
+
+
+class NoveltyTransform(Transform):
+    """Scores the next observation with a :class:`NoveltyEstimator`.
+
+    Writes ``("next", out_key)`` (default ``"novelty"``, float32, shaped like the
+    reward, ``[*batch, 1]``) at every env step (``_step``). Called as a module
+    on a collected batch (``forward``), it scores ``("next", in_key)`` of the
+    whole batch at once, which batches better on CPU; on a tensordict without
+    ``"next"`` it scores ``in_key`` into ``out_key`` at the root.
+
+    Args:
+        estimator: any :class:`NoveltyEstimator`. The transform holds it as a
+            sub-module, so ``state_dict`` carries its weights and normaliser.
+        in_keys: the observation key, one entry. Default: ``["observation"]``.
+        out_keys: the novelty key, one entry. Default: ``["novelty"]``.
+
+    Keyword Args:
+        last_frames: score only the newest ``last_frames`` channels of a
+            ``[..., C, H, W]`` frame stack (RND scores the newest frame: 1).
+            Default: None (the whole observation).
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+        >>> from torchrl_adventurer.novelty import make_estimator
+        >>> env = ContinuousActionVecMockEnv()
+        >>> shape = env.observation_spec["observation"].shape[-1:]
+        >>> env = TransformedEnv(env, NoveltyTransform(make_estimator("bigan", shape)))
+        >>> env.rollout(3)["next", "novelty"].shape
+        torch.Size([3, 1])
+    """
+
+    def __init__(
+        self,
+        estimator: NoveltyEstimator,
+        in_keys: Sequence[NestedKey] | None = None,
+        out_keys: Sequence[NestedKey] | None = None,
+        *,
+        last_frames: int | None = None,
+    ):
+        if not isinstance(estimator, NoveltyEstimator):
+            raise TypeError(f"NoveltyTransform needs a NoveltyEstimator, got {type(estimator).__name__}")
+        in_keys = _one_key(in_keys, "observation", "in_key", "NoveltyTransform")
+        out_keys = _one_key(out_keys, "novelty", "out_key", "NoveltyTransform")
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        if last_frames is not None and last_frames <= 0:
+            raise ValueError(f"last_frames must be positive, got {last_frames}")
+        self.estimator = estimator
+        self.last_frames = last_frames
+
+    def _select(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.last_frames is None:
+            return obs
+        if obs.ndim < 3:
+            raise ValueError(f"last_frames={self.last_frames} needs [..., C, H, W] frames, got shape {tuple(obs.shape)}")
+        return obs[..., -self.last_frames :, :, :]
+
+    def _novelty(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.estimator.score(self._select(obs)).unsqueeze(-1)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        obs = next_tensordict.get(self.in_keys[0])
+        next_tensordict.set(self.out_keys[0], self._novelty(obs))
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        key = self.in_keys[0]
+        nested = ("next", *((key,) if isinstance(key, str) else key))
+        if nested in tensordict.keys(include_nested=True):
+            out = ("next", *((self.out_keys[0],) if isinstance(self.out_keys[0], str) else self.out_keys[0]))
+            tensordict.set(out, self._novelty(tensordict.get(nested)))
+        elif key in tensordict.keys(include_nested=True):
+            tensordict.set(self.out_keys[0], self._novelty(tensordict.get(key)))
+        else:
+            raise KeyError(f"NoveltyTransform: neither ('next', {key!r}) nor {key!r} is in the tensordict")
+        return tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        key = self.in_keys[0]
+        if key not in observation_spec.keys(True, True):
+            raise KeyError(f"NoveltyTransform: the env has no observation {key!r}; it has {list(observation_spec.keys(True, True))}")
+        spec = observation_spec[key]
+        n = len(self.estimator.observation_shape)
+        got = tuple(spec.shape[spec.ndim - n :])
+        if self.last_frames is not None:
+            got = (min(self.last_frames, got[0]), *got[1:]) if len(got) == 3 else got
+        if got != self.estimator.observation_shape:
+            raise ValueError(
+                f"NoveltyTransform: observation {key!r} has shape {tuple(spec.shape)}"
+                f"{f' (newest {self.last_frames} frames)' if self.last_frames else ''}, "
+                f"the estimator expects [..., {', '.join(map(str, self.estimator.observation_shape))}]"
+            )
+        batch = spec.shape[: spec.ndim - n]
+        observation_spec[self.out_keys[0]] = Unbounded(shape=(*batch, 1), dtype=torch.float32, device=spec.device)
+        return observation_spec
+
+
+class IntrinsicRewardNorm(Transform):
+    """Intrinsic reward of Eq. 5 (Liu & Liu, arXiv 2503.18612)::
+
+        r_i = (B - mu(B) + mu(r_e)) / sigma(B)
+
+    with running mean / std of the novelty B and running mean of the extrinsic
+    reward r_e over every step seen so far, updated **once per collected batch**
+    (Algorithm 1, line 11).
+
+    * ``forward(batch)`` (a collected batch, e.g. ``batch = norm(batch)`` after
+      each collector iteration): folds the batch into the statistics (when
+      ``training`` and not frozen), then writes ``("next", out_key)`` for the
+      whole batch with the updated statistics. This is the Eq. 5 of the paper.
+    * ``_step`` (inside an env): writes ``out_key`` with the current statistics
+      and never updates them, since a step does not know where batches end.
+      Before any update the statistics are mu = 0, sigma = 1, mu(r_e) = 0.
+
+    sigma is floored at ``min_std`` (documented clamp) and, with ``clip`` set,
+    r_i is clipped to ``[-clip, clip]``. Non-finite novelty or reward raises.
+
+    Args:
+        in_keys: ``[novelty_key, reward_key]``. Default: ``["novelty", "reward"]``.
+        out_keys: ``[intrinsic_reward_key]``. Default: ``["intrinsic_reward"]``.
+
+    Keyword Args:
+        min_std: floor on sigma(B). Default: 1e-6.
+        clip: optional bound on |r_i|. Default: None.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> norm = IntrinsicRewardNorm()
+        >>> batch = TensorDict({"next": {"novelty": torch.arange(4.).view(4, 1), "reward": torch.zeros(4, 1)}}, [4])
+        >>> norm(batch)["next", "intrinsic_reward"].squeeze(-1)
+        tensor([-1.3416, -0.4472,  0.4472,  1.3416])
+    """
+
+    def __init__(
+        self,
+        in_keys: Sequence[NestedKey] | None = None,
+        out_keys: Sequence[NestedKey] | None = None,
+        *,
+        min_std: float = 1e-6,
+        clip: float | None = None,
+    ):
+        in_keys = ["novelty", "reward"] if in_keys is None else list(in_keys)
+        if len(in_keys) != 2:
+            raise ValueError(f"IntrinsicRewardNorm takes in_keys=[novelty_key, reward_key], got {in_keys}")
+        out_keys = _one_key(out_keys, "intrinsic_reward", "out_key", "IntrinsicRewardNorm")
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        if min_std <= 0:
+            raise ValueError(f"min_std must be positive, got {min_std}")
+        if clip is not None and clip <= 0:
+            raise ValueError(f"clip must be positive or None, got {clip}")
+        self.min_std = float(min_std)
+        self.clip = clip
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("novelty_mean", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("novelty_var", torch.ones((), dtype=torch.float64))
+        self.register_buffer("reward_mean", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("frozen", torch.zeros((), dtype=torch.bool))
+
+    # ---------------------------------------------------------- statistics
+    def freeze(self) -> IntrinsicRewardNorm:
+        """Stop updating the statistics (evaluation, or a loaded normaliser)."""
+        self.frozen.fill_(True)
+        return self
+
+    def unfreeze(self) -> IntrinsicRewardNorm:
+        self.frozen.fill_(False)
+        return self
+
+    @property
+    def novelty_std(self) -> torch.Tensor:
+        return self.novelty_var.sqrt().clamp_min(self.min_std)
+
+    def _check(self, novelty: torch.Tensor, reward: torch.Tensor) -> None:
+        for name, t in (("novelty", novelty), ("reward", reward)):
+            if not torch.isfinite(t).all():
+                raise ValueError(f"IntrinsicRewardNorm got non-finite {name} ({self.in_keys[0 if name == 'novelty' else 1]!r})")
+        if novelty.shape != reward.shape:
+            raise ValueError(f"IntrinsicRewardNorm: novelty shape {tuple(novelty.shape)} differs from reward shape {tuple(reward.shape)}")
+
+    @torch.no_grad()
+    def update(self, novelty: torch.Tensor, reward: torch.Tensor) -> None:
+        """Fold one batch of novelty and extrinsic reward into the running statistics."""
+        self._check(novelty, reward)
+        b = novelty.detach().double().reshape(-1)
+        r = reward.detach().double().reshape(-1)
+        n = b.numel()
+        if n == 0:
+            return
+        tot = self.count + n
+        w = n / tot
+        delta = b.mean() - self.novelty_mean
+        self.novelty_var.copy_(self.novelty_var * (1 - w) + b.var(unbiased=False) * w + delta.pow(2) * w * (1 - w))
+        self.novelty_mean += delta * w
+        self.reward_mean += (r.mean() - self.reward_mean) * w
+        self.count.copy_(tot)
+
+    def normalize(self, novelty: torch.Tensor) -> torch.Tensor:
+        """Eq. 5 with the current statistics."""
+        out = (novelty.double() - self.novelty_mean + self.reward_mean) / self.novelty_std
+        if self.clip is not None:
+            out = out.clamp(-self.clip, self.clip)
+        return out.to(novelty.dtype if novelty.is_floating_point() else torch.float32)
+
+    # ------------------------------------------------------------ hooks
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        novelty = next_tensordict.get(self.in_keys[0])
+        self._check(novelty, next_tensordict.get(self.in_keys[1]))
+        next_tensordict.set(self.out_keys[0], self.normalize(novelty))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        src = tensordict.get("next") if "next" in tensordict.keys() else tensordict
+        for key in self.in_keys:
+            if key not in src.keys(include_nested=True):
+                raise KeyError(f"IntrinsicRewardNorm: key {key!r} missing from the batch (looked under 'next' when present)")
+        novelty, reward = src.get(self.in_keys[0]), src.get(self.in_keys[1])
+        if self.training and not bool(self.frozen):
+            self.update(novelty, reward)
+        else:
+            self._check(novelty, reward)
+        src.set(self.out_keys[0], self.normalize(novelty))
+        return tensordict
+
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        ref = None
+        for key in reward_spec.keys(True, True):
+            ref = reward_spec[key]
+            break
+        shape = ref.shape if ref is not None else (*self.parent.batch_size, 1)
+        device = ref.device if ref is not None else None
+        reward_spec[self.out_keys[0]] = Unbounded(shape=shape, dtype=torch.float32, device=device)
+        return reward_spec
+
+    def extra_repr(self) -> str:
+        return f"in_keys={self.in_keys}, out_keys={self.out_keys}, count={int(self.count)}"

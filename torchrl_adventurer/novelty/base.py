@@ -1,0 +1,325 @@
+"""The novelty-estimator protocol, its input normaliser, trainer and registry.
+
+Every estimator (BiGAN, RND, VAE, GAEX) is a :class:`NoveltyEstimator`: it
+scores a batch of observations (higher = more novel) and returns its training
+losses as a TensorDict of ``loss_*`` terms. Optimisers never live inside an
+estimator: :class:`NoveltyTrainer` owns them, so a recipe, a validation script
+or a user fits any estimator in a few lines::
+
+    >>> import torch
+    >>> from torchrl_adventurer.novelty import NoveltyTrainer, make_estimator
+    >>> est = make_estimator("bigan", (8,))
+    >>> trainer = NoveltyTrainer(est)
+    >>> logs = trainer.step(torch.randn(32, 8))
+    >>> sorted(k for k in logs if k.startswith("loss_"))
+    ['loss_discriminator', 'loss_generator', 'loss_reconstruction']
+    >>> est.score(torch.randn(5, 8)).shape
+    torch.Size([5])
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Sequence
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+__all__ = [
+    "NoveltyEstimator",
+    "NoveltyTrainer",
+    "RunningObsNorm",
+    "make_estimator",
+    "register_estimator",
+    "estimator_names",
+]
+
+
+class RunningObsNorm(nn.Module):
+    """Per-element running mean / std of observations (Chan et al. parallel update).
+
+    Statistics have the full observation shape (per pixel for ``C x H x W``
+    frames, per feature for vectors), unlike TorchRL's ``RNDTransform`` which
+    keeps ``obs.shape[-1:]`` (per image column). Normalised inputs are clipped to
+    ``[-clip, clip]`` as in RND (Burda et al. 2018).
+
+    Args:
+        shape: the observation shape (without batch dimensions).
+
+    Keyword Args:
+        clip: clipping bound of the normalised input. Default: 5.
+        eps: floor on the variance, so constant pixels map to 0 and a new value
+            there maps to ``+-clip``. Default: 1e-4 (inputs live in [0, 1]).
+    """
+
+    def __init__(self, shape: Sequence[int], *, clip: float = 5.0, eps: float = 1e-4):
+        super().__init__()
+        self.clip = float(clip)
+        self.eps = float(eps)
+        self.register_buffer("mean", torch.zeros(tuple(shape)))
+        self.register_buffer("var", torch.ones(tuple(shape)))
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        """Fold a batch ``[N, *shape]`` into the running statistics."""
+        x = x.reshape(-1, *self.mean.shape).float()
+        n = x.shape[0]
+        if n == 0:
+            return
+        b_mean = x.mean(0)
+        b_var = x.var(0, unbiased=False)
+        tot = self.count + n
+        w = (n / tot).float()
+        delta = b_mean - self.mean
+        m2 = self.var * (self.count / tot).float() + b_var * w
+        m2 += delta.pow(2) * (w * (self.count / tot).float())
+        self.mean += delta * w
+        self.var.copy_(m2)
+        self.count.copy_(tot)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.count == 0:
+            return x
+        std = (self.var + self.eps).sqrt()
+        return ((x - self.mean) / std).clamp(-self.clip, self.clip)
+
+
+class NoveltyEstimator(nn.Module):
+    """Base class of novelty estimators.
+
+    Subclasses implement :meth:`_score` and :meth:`_loss` on *preprocessed*
+    inputs of shape ``[N, *observation_shape]`` and declare :meth:`param_groups`.
+
+    Preprocessing happens in exactly one place, :meth:`preprocess`: it checks
+    the trailing shape, the dtype and finiteness, scales ``uint8`` images to
+    ``[0, 1]`` (``x / 255``), flattens the batch dimensions and, if the estimator
+    has an input normaliser, applies it.
+
+    Args:
+        observation_shape: the shape of one observation, e.g. ``(1, 84, 84)`` or ``(31,)``.
+
+    Keyword Args:
+        normalize_obs: keep a :class:`RunningObsNorm` of the inputs. Its
+            statistics are updated by :meth:`update_normalizer` (the trainer
+            calls it on each batch it trains on).
+    """
+
+    #: names of the loss terms returned by :meth:`loss`
+    loss_keys: tuple[str, ...] = ()
+    #: Adam learning rate per parameter group, used when the trainer is given none
+    default_lr: dict[str, float] = {}
+
+    def __init__(self, observation_shape: Sequence[int], *, normalize_obs: bool = True):
+        super().__init__()
+        shape = tuple(int(s) for s in observation_shape)
+        if not shape or any(s <= 0 for s in shape):
+            raise ValueError(f"observation_shape must be a non-empty tuple of positive ints, got {observation_shape!r}")
+        if len(shape) not in (1, 3):
+            raise ValueError(
+                f"observation_shape must be (D,) for vectors or (C, H, W) for images, got {shape}"
+            )
+        self.observation_shape = shape
+        self.obs_norm = RunningObsNorm(shape) if normalize_obs else None
+
+    @property
+    def is_image(self) -> bool:
+        return len(self.observation_shape) == 3
+
+    # ------------------------------------------------------------------ input
+    def check_obs(self, obs: torch.Tensor) -> None:
+        """Raise a clear error for a wrong shape, dtype or non-finite values."""
+        if not isinstance(obs, torch.Tensor):
+            raise TypeError(f"{type(self).__name__} expects a torch.Tensor, got {type(obs).__name__}")
+        nd = len(self.observation_shape)
+        if obs.ndim < nd or tuple(obs.shape[obs.ndim - nd:]) != self.observation_shape:
+            raise ValueError(
+                f"{type(self).__name__} expects observations of shape [..., {', '.join(map(str, self.observation_shape))}], "
+                f"got {tuple(obs.shape)}"
+            )
+        if obs.dtype == torch.uint8:
+            return
+        if not obs.is_floating_point():
+            raise TypeError(
+                f"{type(self).__name__} expects uint8 images or floating-point observations, got dtype {obs.dtype}"
+            )
+        if not torch.isfinite(obs).all():
+            raise ValueError(f"{type(self).__name__} got non-finite (NaN or Inf) observations")
+
+    def preprocess(self, obs: torch.Tensor, *, normalize: bool = True) -> torch.Tensor:
+        """Validate, scale uint8 to [0, 1], flatten batch dims, normalise."""
+        self.check_obs(obs)
+        x = obs.reshape(-1, *self.observation_shape)
+        x = x.float().div_(255.0) if obs.dtype == torch.uint8 else x.float()
+        if normalize and self.obs_norm is not None:
+            x = self.obs_norm(x)
+        return x
+
+    @torch.no_grad()
+    def update_normalizer(self, obs: torch.Tensor) -> None:
+        if self.obs_norm is not None:
+            self.obs_norm.update(self.preprocess(obs, normalize=False))
+
+    # --------------------------------------------------------------- protocol
+    @torch.no_grad()
+    def score(self, obs: torch.Tensor) -> torch.Tensor:
+        """Novelty of each observation, shape ``obs.shape[:-len(observation_shape)]``."""
+        batch_shape = obs.shape[: obs.ndim - len(self.observation_shape)] if isinstance(obs, torch.Tensor) else None
+        x = self.preprocess(obs)
+        return self._score(x).reshape(batch_shape)
+
+    def loss(self, obs: torch.Tensor, *, terms: Iterable[str] | None = None) -> TensorDict:
+        """Training losses on a batch, a TensorDict of scalar ``loss_*`` terms.
+
+        ``terms`` restricts the computation to some loss keys (a trainer that
+        steps one parameter group at a time uses it to skip work).
+        """
+        x = self.preprocess(obs)
+        wanted = set(self.loss_keys if terms is None else terms)
+        unknown = wanted - set(self.loss_keys)
+        if unknown:
+            raise KeyError(f"{type(self).__name__} has no loss terms {sorted(unknown)}; known: {list(self.loss_keys)}")
+        return self._loss(x, wanted)
+
+    def param_groups(self) -> dict[str, tuple[list[nn.Parameter], tuple[str, ...]]]:
+        """Parameter groups stepped in order, each with the loss terms it minimises.
+
+        Adversarial estimators return the discriminator group first, then the
+        encoder / generator group.
+        """
+        raise NotImplementedError
+
+    def _score(self, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _loss(self, x: torch.Tensor, terms: set[str]) -> TensorDict:
+        raise NotImplementedError
+
+    def extra_repr(self) -> str:
+        return f"observation_shape={self.observation_shape}"
+
+
+class NoveltyTrainer:
+    """Fits a :class:`NoveltyEstimator`: one optimiser per parameter group.
+
+    ``step(obs)`` does one update on a batch: it folds the batch into the input
+    normaliser (optional), then, for each parameter group in order
+    (adversarial estimators: discriminator first, then encoder / generator),
+    recomputes the group's loss terms with the current weights and takes one
+    Adam step on that group only.
+
+    Args:
+        estimator: the estimator to train.
+
+    Keyword Args:
+        lr: Adam learning rate, a float or a ``{group: lr}`` dict. Default: the
+            estimator's ``default_lr``, else 1e-4.
+        betas: Adam betas. Default: (0.5, 0.999), the usual choice for GANs
+            (Radford et al. 2016); it also serves the non-adversarial estimators.
+        batch_size: if set, each ``step`` trains on a random sub-sample of this
+            many observations (RND trains on 25 % of each batch).
+        update_normalizer: fold each batch into the estimator's input normaliser.
+        max_grad_norm: gradient-norm clip per group (``None``: no clipping).
+    """
+
+    def __init__(
+        self,
+        estimator: NoveltyEstimator,
+        *,
+        lr: float | dict[str, float] | None = None,
+        betas: tuple[float, float] = (0.5, 0.999),
+        batch_size: int | None = None,
+        update_normalizer: bool = True,
+        max_grad_norm: float | None = 10.0,
+    ):
+        if not isinstance(estimator, NoveltyEstimator):
+            raise TypeError(f"NoveltyTrainer needs a NoveltyEstimator, got {type(estimator).__name__}")
+        if batch_size is not None and batch_size <= 0:
+            raise ValueError(f"batch_size must be positive, got {batch_size}")
+        self.estimator = estimator
+        self.batch_size = batch_size
+        self.update_normalizer = update_normalizer
+        self.max_grad_norm = max_grad_norm
+        self.groups = estimator.param_groups()
+        if lr is None:
+            lrs = {name: estimator.default_lr.get(name, 1e-4) for name in self.groups}
+        elif isinstance(lr, dict):
+            lrs = lr
+        else:
+            lrs = {name: lr for name in self.groups}
+        bad = {k: v for k, v in lrs.items() if not float(v) > 0}
+        if bad:
+            raise ValueError(f"learning rates must be positive, got {bad}")
+        missing = set(self.groups) - set(lrs)
+        if missing:
+            raise ValueError(f"lr dict is missing groups {sorted(missing)}; groups are {list(self.groups)}")
+        self.optimizers = {
+            name: torch.optim.Adam(params, lr=float(lrs[name]), betas=betas)
+            for name, (params, _) in self.groups.items()
+        }
+
+    def step(self, obs: torch.Tensor) -> dict[str, float]:
+        est = self.estimator
+        est.check_obs(obs)
+        obs = obs.reshape(-1, *est.observation_shape)
+        if self.batch_size is not None and obs.shape[0] > self.batch_size:
+            idx = torch.randperm(obs.shape[0], device=obs.device)[: self.batch_size]
+            obs = obs[idx]
+        was_training = est.training
+        est.train()
+        if self.update_normalizer:
+            est.update_normalizer(obs)
+        logs: dict[str, float] = {}
+        for name, (params, keys) in self.groups.items():
+            losses = est.loss(obs, terms=keys)
+            total = sum(losses[k] for k in keys)
+            opt = self.optimizers[name]
+            opt.zero_grad(set_to_none=True)
+            total.backward(inputs=params)
+            if self.max_grad_norm is not None:
+                gn = nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+                logs[f"grad_norm_{name}"] = float(gn)
+            opt.step()
+            for k, v in losses.items():
+                logs[k] = float(v.detach())
+        est.train(was_training)
+        bad = [k for k, v in logs.items() if not math.isfinite(v)]
+        if bad:
+            raise FloatingPointError(f"non-finite estimator losses {bad}: lower the learning rate or check the inputs")
+        return logs
+
+    def fit(self, data: torch.Tensor, *, steps: int, batch_size: int = 64, generator: torch.Generator | None = None) -> list[dict[str, float]]:
+        """Train ``steps`` updates on random minibatches of ``data`` ``[N, *obs_shape]``."""
+        history = []
+        n = data.shape[0]
+        for _ in range(steps):
+            idx = torch.randint(n, (min(batch_size, n),), generator=generator)
+            history.append(self.step(data[idx]))
+        return history
+
+    def state_dict(self) -> dict:
+        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name, opt in self.optimizers.items():
+            opt.load_state_dict(state[name])
+
+
+_REGISTRY: dict[str, Callable[..., NoveltyEstimator]] = {}
+
+
+def register_estimator(name: str, factory: Callable[..., NoveltyEstimator]) -> None:
+    """Register ``factory(observation_shape, **kwargs)`` under ``name``."""
+    _REGISTRY[name] = factory
+
+
+def estimator_names() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def make_estimator(name: str, observation_shape: Sequence[int], **kwargs) -> NoveltyEstimator:
+    """Build a registered estimator by name (``bigan``, ``bigan_lg``, ``bigan_ld``, ...)."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown novelty estimator {name!r}; known estimators: {', '.join(estimator_names())}")
+    return _REGISTRY[name](observation_shape, **kwargs)

@@ -1,0 +1,191 @@
+"""BiGAN novelty (Adventurer, Liu & Liu, arXiv 2503.18612, Eqs. 3-4)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from torch import nn
+from torch.nn.utils.parametrizations import spectral_norm
+
+from .base import NoveltyEstimator, register_estimator
+from .networks import ConvDecoder, conv_out_dim, conv_trunk, mlp
+
+__all__ = ["BiGANNovelty"]
+
+
+def _lrelu() -> nn.Module:
+    return nn.LeakyReLU(0.2)
+
+
+class BiGANNovelty(NoveltyEstimator):
+    """BiGAN novelty estimator: encoder E, generator G, joint discriminator D(s, z).
+
+    Training (Eq. 3 of Liu & Liu, the BiGAN minimax game of Donahue et al. 2017)::
+
+        min_{E,G} max_D  E_s[log D(s, E(s))] + E_z[log(1 - D(G(z), z))]
+
+    with the non-saturating generator loss. Novelty (Eq. 4, the EGBAD anomaly
+    score of Zenati et al. 2018 with w = 1 - alpha)::
+
+        B(s) = alpha * L_G(s) + (1 - alpha) * L_D(s)
+        L_G(s) = || s - G(E(s)) ||_1
+        L_D(s) = || f_D(s, E(s)) - f_D(G(E(s)), E(s)) ||_1
+
+    where f_D is D's last hidden layer and z = E(s) in both D calls. The L1
+    norms are averaged over elements (so alpha weighs the two terms whatever the
+    image size) and measured in the normalised input space.
+
+    What made this work on Atari frames (see ``tests/test_bigan_frames.py``):
+
+    * **Per-pixel input normalisation** (running mean / std, clipped to +-5, as
+      RND does). Raw [0, 1] frames let the score follow image brightness; the
+      normalised space makes every pixel that the training states keep constant
+      count, which is exactly where a new room or a new game differs.
+    * **An explicit cycle-consistency term** ``recon_weight * mean|s - G(E(s))|``
+      in the E/G loss (ALICE, Li et al. 2017), and a large weight on it. The
+      pure Eq. 3 objective only reaches ``G(E(s)) ~ s`` at the game's optimum,
+      which a few hundred updates never approach, so L_G separated nothing and
+      training on another game did not make it familiar. With weights 1 or 10
+      the adversarial gradient (about 100x an element-mean L1's) still
+      dominated E/G: reconstructions stayed at the mean image and the score on
+      a second game swung between AUROC 0 and 1. At 300 the reconstruction
+      leads, the adversarial game shapes the latent, and both games
+      reconstruct within 200 updates. ``recon_weight=0`` gives the pure objective.
+    * **A faster E/G than D** (Adam 1e-3 against 2e-4, ``default_lr``): the
+      autoencoding path must learn in a few hundred updates.
+    * **Spectral norm on every D layer** (Miyato et al. 2018) keeps D from
+      overpowering E/G, so the adversarial terms stay informative and L_D
+      stays bounded; no EMA copy is needed with it.
+
+    Args:
+        observation_shape: ``(D,)`` selects the MLP variant, ``(C, H, W)`` the
+            conv variant (84 x 84 Atari frames in particular).
+
+    Keyword Args:
+        alpha: weight of L_G in Eq. 4. Default: 0.9 (the paper). ``alpha=1`` is
+            the ``bigan_lg`` ablation, ``alpha=0`` is ``bigan_ld``.
+        latent_dim: size of z. Default: 64.
+        channels: conv widths of E, G and D (conv variant). Default: (32, 64, 64).
+        hidden: MLP width (vector variant) and D's joint width. Default: 256.
+        recon_weight: weight of the cycle-consistency term (an element-mean
+            L1). Default: 300.
+        normalize_obs: keep a per-element running input normaliser. Default: True.
+
+    Examples:
+        >>> import torch
+        >>> est = BiGANNovelty((1, 84, 84))
+        >>> est.score(torch.randint(0, 256, (2, 3, 1, 84, 84), dtype=torch.uint8)).shape
+        torch.Size([2, 3])
+        >>> l_g, l_d = est.components(torch.rand(4, 1, 84, 84))
+        >>> l_g.shape, l_d.shape
+        (torch.Size([4]), torch.Size([4]))
+    """
+
+    loss_keys = ("loss_discriminator", "loss_generator", "loss_reconstruction")
+    default_lr = {"discriminator": 2e-4, "generator": 1e-3}
+
+    def __init__(
+        self,
+        observation_shape: Sequence[int],
+        *,
+        alpha: float = 0.9,
+        latent_dim: int = 64,
+        channels: Sequence[int] = (32, 64, 64),
+        hidden: int = 256,
+        recon_weight: float = 300.0,
+        normalize_obs: bool = True,
+    ):
+        super().__init__(observation_shape, normalize_obs=normalize_obs)
+        if not 0.0 <= alpha <= 1.0:
+            raise ValueError(f"alpha must lie in [0, 1], got {alpha}")
+        if latent_dim <= 0 or hidden <= 0:
+            raise ValueError(f"latent_dim and hidden must be positive, got {latent_dim}, {hidden}")
+        if recon_weight < 0:
+            raise ValueError(f"recon_weight must be >= 0, got {recon_weight}")
+        self.alpha = float(alpha)
+        self.latent_dim = int(latent_dim)
+        self.recon_weight = float(recon_weight)
+        sn = spectral_norm
+        shape = self.observation_shape
+        if self.is_image:
+            feat = conv_out_dim(shape, channels)
+            self.encoder = nn.Sequential(conv_trunk(shape[0], channels, act=_lrelu), nn.Linear(feat, latent_dim))
+            self.generator = ConvDecoder(latent_dim, shape, channels)
+            self.d_x = nn.Sequential(conv_trunk(shape[0], channels, wrap=sn, act=_lrelu), sn(nn.Linear(feat, hidden)), _lrelu())
+        else:
+            (dim,) = shape
+            self.encoder = mlp([dim, hidden, hidden, latent_dim], act=_lrelu)
+            self.generator = mlp([latent_dim, hidden, hidden, dim])
+            self.d_x = mlp([dim, hidden, hidden], wrap=sn, act=_lrelu, last_act=True)
+        self.d_z = mlp([latent_dim, hidden], wrap=sn, act=_lrelu, last_act=True)
+        self.d_joint = mlp([2 * hidden, hidden], wrap=sn, act=_lrelu, last_act=True)  # f_D
+        self.d_out = sn(nn.Linear(hidden, 1))
+
+    # ----------------------------------------------------------- networks
+    def features(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """f_D(x, z): the discriminator's last hidden layer."""
+        return self.d_joint(torch.cat([self.d_x(x), self.d_z(z)], dim=-1))
+
+    def discriminate(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Logit of D(x, z) being a real (s, E(s)) pair."""
+        return self.d_out(self.features(x, z)).squeeze(-1)
+
+    def _components(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        z = self.encoder(x)
+        rec = self.generator(z)
+        l_g = (x - rec).abs().flatten(1).mean(1)
+        f_real = self.features(x, z)
+        f_rec = self.features(rec, z)
+        l_d = (f_real - f_rec).abs().mean(1)
+        return l_g, l_d
+
+    @torch.no_grad()
+    def components(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-sample ``(L_G, L_D)`` of Eq. 4, each of the batch shape of ``obs``."""
+        batch_shape = obs.shape[: obs.ndim - len(self.observation_shape)]
+        l_g, l_d = self._components(self.preprocess(obs))
+        return l_g.reshape(batch_shape), l_d.reshape(batch_shape)
+
+    def _score(self, x: torch.Tensor) -> torch.Tensor:
+        # Eq. 4; skip the term whose weight is 0 (the ablations)
+        if self.alpha == 1.0:
+            return (x - self.generator(self.encoder(x))).abs().flatten(1).mean(1)
+        l_g, l_d = self._components(x)
+        return self.alpha * l_g + (1.0 - self.alpha) * l_d
+
+    # ------------------------------------------------------------- losses
+    def _loss(self, x: torch.Tensor, terms: set[str]) -> TensorDict:
+        out: dict[str, torch.Tensor] = {}
+        z_real = self.encoder(x)
+        z_fake = torch.randn(x.shape[0], self.latent_dim, device=x.device)
+        x_fake = self.generator(z_fake)
+        d_real = self.discriminate(x, z_real)
+        d_fake = self.discriminate(x_fake, z_fake)
+        ones, zeros = torch.ones_like(d_real), torch.zeros_like(d_real)
+        if "loss_discriminator" in terms:
+            out["loss_discriminator"] = F.binary_cross_entropy_with_logits(d_real, ones) + F.binary_cross_entropy_with_logits(d_fake, zeros)
+        if "loss_generator" in terms:
+            out["loss_generator"] = F.binary_cross_entropy_with_logits(d_real, zeros) + F.binary_cross_entropy_with_logits(d_fake, ones)
+        if "loss_reconstruction" in terms:
+            rec = self.generator(z_real)
+            out["loss_reconstruction"] = self.recon_weight * (x - rec).abs().mean()
+        return TensorDict(out, batch_size=[])
+
+    def param_groups(self):
+        d_params = [*self.d_x.parameters(), *self.d_z.parameters(), *self.d_joint.parameters(), *self.d_out.parameters()]
+        eg_params = [*self.encoder.parameters(), *self.generator.parameters()]
+        groups = {"discriminator": (d_params, ("loss_discriminator",)), "generator": (eg_params, ("loss_generator",))}
+        if self.recon_weight > 0:
+            groups["generator"] = (eg_params, ("loss_generator", "loss_reconstruction"))
+        return groups
+
+    def extra_repr(self) -> str:
+        return f"observation_shape={self.observation_shape}, alpha={self.alpha}, latent_dim={self.latent_dim}"
+
+
+register_estimator("bigan", BiGANNovelty)
+register_estimator("bigan_lg", lambda shape, **kw: BiGANNovelty(shape, **{"alpha": 1.0, **kw}))
+register_estimator("bigan_ld", lambda shape, **kw: BiGANNovelty(shape, **{"alpha": 0.0, **kw}))
