@@ -28,7 +28,8 @@ class NoveltyTransform(Transform):
     """Scores the next observation with a :class:`NoveltyEstimator`.
 
     Writes ``("next", out_key)`` (default ``"novelty"``, float32, shaped like the
-    reward, ``[*batch, 1]``) at every env step (``_step``). Called as a module
+    reward, ``[*batch, 1]``) at every env step (``_step``) and for the reset
+    observation (``_reset``). Called as a module
     on a collected batch (``forward``), it scores ``("next", in_key)`` of the
     whole batch at once, which batches better on CPU; on a tensordict without
     ``"next"`` it scores ``in_key`` into ``out_key`` at the root.
@@ -101,6 +102,8 @@ class NoveltyTransform(Transform):
         return tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        # novelty is an observation entry: the reset observation gets its score too
+        tensordict_reset.set(self.out_keys[0], self._novelty(tensordict_reset.get(self.in_keys[0])))
         return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -133,8 +136,9 @@ class IntrinsicRewardNorm(Transform):
     (Algorithm 1, line 11).
 
     * ``forward(batch)`` (a collected batch, e.g. ``batch = norm(batch)`` after
-      each collector iteration): folds the batch into the statistics (when
-      ``training`` and not frozen), then writes ``("next", out_key)`` for the
+      each collector iteration): folds the batch into the statistics (unless
+      :meth:`freeze` was called; like ``VecNormV2``, the train / eval mode does
+      not matter, since ``TransformedEnv`` puts its transforms in eval mode), then writes ``("next", out_key)`` for the
       whole batch with the updated statistics. This is the Eq. 5 of the paper.
     * ``_step`` (inside an env): writes ``out_key`` with the current statistics
       and never updates them, since a step does not know where batches end.
@@ -246,7 +250,7 @@ class IntrinsicRewardNorm(Transform):
             if key not in src.keys(include_nested=True):
                 raise KeyError(f"IntrinsicRewardNorm: key {key!r} missing from the batch (looked under 'next' when present)")
         novelty, reward = src.get(self.in_keys[0]), src.get(self.in_keys[1])
-        if self.training and not bool(self.frozen):
+        if not bool(self.frozen):
             self.update(novelty, reward)
         else:
             self._check(novelty, reward)

@@ -20,7 +20,8 @@ or a user fits any estimator in a few lines::
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 
 import torch
 from tensordict import TensorDict
@@ -156,6 +157,17 @@ class NoveltyEstimator(nn.Module):
             x = self.obs_norm(x)
         return x
 
+    @contextmanager
+    def scoring(self) -> Iterator[None]:
+        """Eval mode while scoring: no spectral-norm power iteration, no dropout,
+        so a score never changes the estimator (restores the previous mode)."""
+        was_training = self.training
+        self.eval()
+        try:
+            yield
+        finally:
+            self.train(was_training)
+
     @torch.no_grad()
     def update_normalizer(self, obs: torch.Tensor) -> None:
         if self.obs_norm is not None:
@@ -167,7 +179,8 @@ class NoveltyEstimator(nn.Module):
         """Novelty of each observation, shape ``obs.shape[:-len(observation_shape)]``."""
         batch_shape = obs.shape[: obs.ndim - len(self.observation_shape)] if isinstance(obs, torch.Tensor) else None
         x = self.preprocess(obs)
-        return self._score(x).reshape(batch_shape)
+        with self.scoring():
+            return self._score(x).reshape(batch_shape)
 
     def loss(self, obs: torch.Tensor, *, terms: Iterable[str] | None = None) -> TensorDict:
         """Training losses on a batch, a TensorDict of scalar ``loss_*`` terms.

@@ -146,7 +146,9 @@ class BiGANNovelty(NoveltyEstimator):
     def components(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-sample ``(L_G, L_D)`` of Eq. 4, each of the batch shape of ``obs``."""
         batch_shape = obs.shape[: obs.ndim - len(self.observation_shape)]
-        l_g, l_d = self._components(self.preprocess(obs))
+        x = self.preprocess(obs)
+        with self.scoring():
+            l_g, l_d = self._components(x)
         return l_g.reshape(batch_shape), l_d.reshape(batch_shape)
 
     def _score(self, x: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,80 @@
+import torch
+from tensordict import TensorDict
+
+from torchrl_adventurer.objectives import DualGAE, dual_gae
+
+
+def _loop_gae(r, v, nv, done, term, gamma, lmbda):
+    """CleanRL-style reverse loop over the time axis (dim 1) of [N, T] tensors."""
+    adv = torch.zeros_like(r)
+    last = torch.zeros(r.shape[0])
+    for t in reversed(range(r.shape[1])):
+        delta = r[:, t] + gamma * nv[:, t] * (1 - term[:, t]) - v[:, t]
+        last = delta + gamma * lmbda * (1 - done[:, t]) * last
+        adv[:, t] = last
+    return adv
+
+
+def _batch(N=3, T=20, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    r = lambda: torch.randn(N, T, 1, generator=g)
+    done = torch.rand(N, T, 1, generator=g) < 0.15
+    term = done & (torch.rand(N, T, 1, generator=g) < 0.5)  # some ends are truncations
+    return r(), r(), r(), r(), r(), r(), done, term
+
+
+def test_dual_gae_matches_plain_loop_both_streams():
+    re_, ri, ve, nve, vi, nvi, done, term = _batch()
+    out = dual_gae(re_, ri, ve, nve, vi, nvi, done, term, gamma_ext=0.999, gamma_int=0.99, lmbda=0.95, beta=0.3)
+    sq = lambda x: x.squeeze(-1).float()
+    adv_e = _loop_gae(sq(re_), sq(ve), sq(nve), sq(done), sq(term), 0.999, 0.95)
+    zeros = torch.zeros_like(sq(done))
+    adv_i = _loop_gae(sq(ri), sq(vi), sq(nvi), zeros, zeros, 0.99, 0.95)  # non-episodic
+    torch.testing.assert_close(out["advantage_ext"].squeeze(-1), adv_e)
+    torch.testing.assert_close(out["advantage_int"].squeeze(-1), adv_i)
+    torch.testing.assert_close(out["advantage"].squeeze(-1), adv_e + 0.3 * adv_i)
+    torch.testing.assert_close(out["value_target_ext"], out["advantage_ext"] + ve)
+    torch.testing.assert_close(out["value_target_int"], out["advantage_int"] + vi)
+
+
+def test_episodic_intrinsic_option_stops_at_episode_ends():
+    re_, ri, ve, nve, vi, nvi, done, term = _batch(seed=1)
+    out = dual_gae(re_, ri, ve, nve, vi, nvi, done, term, episodic_intrinsic=True, gamma_int=0.9, lmbda=0.8)
+    sq = lambda x: x.squeeze(-1).float()
+    adv_i = _loop_gae(sq(ri), sq(vi), sq(nvi), sq(done), sq(term), 0.9, 0.8)
+    torch.testing.assert_close(out["advantage_int"].squeeze(-1), adv_i)
+
+
+def test_keyed_module_runs_value_network_and_feeds_clip_ppo_loss():
+    from tensordict.nn import NormalParamExtractor, ProbabilisticTensorDictModule, TensorDictModule
+    from torchrl.modules import ProbabilisticActor, TanhNormal
+    from torchrl.objectives import ClipPPOLoss
+
+    from torchrl_adventurer.modules import make_dual_critic
+
+    N, T, D = 2, 16, 5
+    critic = make_dual_critic(torch.nn.Linear(D, 2), ["observation"])
+    re_, ri, *_ , done, term = _batch(N, T)
+    obs = torch.randn(N, T, D)
+    td = TensorDict(
+        {"observation": obs, "action": torch.rand(N, T, 1) * 2 - 1, "action_log_prob": torch.zeros(N, T),
+         "next": {"observation": torch.randn(N, T, D), "reward": re_, "intrinsic_reward": ri, "done": done, "terminated": term}},
+        [N, T],
+    )
+    gae = DualGAE(critic, beta=0.5)
+    gae(td)
+    with torch.no_grad():
+        ref = dual_gae(re_, ri, critic(td.select("observation").clone())["state_value_ext"], critic(td["next"].select("observation").clone())["state_value_ext"],
+                       critic(td.select("observation").clone())["state_value_int"], critic(td["next"].select("observation").clone())["state_value_int"],
+                       done, term, beta=0.5)
+    torch.testing.assert_close(td["advantage"], ref["advantage"])
+    assert td["value_target"].shape == (N, T, 2)
+
+    net = torch.nn.Sequential(torch.nn.Linear(D, 2), NormalParamExtractor())
+    actor = ProbabilisticActor(TensorDictModule(net, ["observation"], ["loc", "scale"]), in_keys=["loc", "scale"],
+                               distribution_class=TanhNormal, return_log_prob=True)
+    loss = ClipPPOLoss(actor, critic, normalize_advantage=False)
+    out = loss(td.reshape(-1))
+    assert torch.isfinite(out["loss_critic"]) and out["loss_critic"] > 0
+    out["loss_critic"].backward()
+    assert critic.module.net.weight.grad.abs()[1].sum() > 0  # the intrinsic head is trained too

@@ -1,0 +1,108 @@
+import pytest
+import torch
+
+from torchrl_adventurer.novelty import BiGANNovelty, NoveltyEstimator, NoveltyTrainer, RunningObsNorm, estimator_names, make_estimator
+
+
+def test_running_obs_norm_matches_full_batch_statistics():
+    norm = RunningObsNorm((3, 4))
+    chunks = [torch.randn(n, 3, 4) * 2 + 1 for n in (5, 17, 1, 40)]
+    for c in chunks:
+        norm.update(c)
+    full = torch.cat(chunks)
+    torch.testing.assert_close(norm.mean, full.mean(0))
+    torch.testing.assert_close(norm.var, full.var(0, unbiased=False), rtol=1e-4, atol=1e-5)
+    assert int(norm.count) == full.shape[0]
+    x = torch.full((1, 3, 4), 1e6)
+    assert norm(x).max() == norm.clip  # clipped
+
+
+@pytest.mark.parametrize("shape", [(8,), (1, 84, 84)])
+def test_score_shape_and_uint8_scaling(shape):
+    est = make_estimator("bigan", shape)
+    if len(shape) == 3:
+        raw = torch.randint(0, 256, (2, 3, *shape), dtype=torch.uint8)
+        torch.testing.assert_close(est.score(raw), est.score(raw.float() / 255), rtol=1e-4, atol=1e-4)
+    else:
+        raw = torch.randn(2, 3, *shape)
+    s = est.score(raw)
+    assert s.shape == (2, 3) and torch.isfinite(s).all() and not s.requires_grad
+
+
+@pytest.mark.parametrize(
+    "obs, err, match",
+    [
+        (torch.randn(4, 7), ValueError, "shape"),
+        (torch.randint(0, 5, (4, 8), dtype=torch.int32), TypeError, "dtype"),
+        (torch.full((4, 8), float("nan")), ValueError, "non-finite"),
+        (torch.full((4, 8), float("inf")), ValueError, "non-finite"),
+    ],
+)
+def test_bad_input_raises_clear_error(obs, err, match):
+    est = make_estimator("bigan", (8,))
+    with pytest.raises(err, match=match):
+        est.score(obs)
+    with pytest.raises(err, match=match):
+        NoveltyTrainer(est).step(obs)
+
+
+def test_registry_errors_and_config_validation():
+    assert "bigan" in estimator_names()
+    with pytest.raises(ValueError, match="unknown novelty estimator 'bigann'.*bigan"):
+        make_estimator("bigann", (8,))
+    with pytest.raises(ValueError, match="alpha"):
+        BiGANNovelty((8,), alpha=1.5)
+    with pytest.raises(ValueError, match="observation_shape"):
+        BiGANNovelty((4, 4))
+    with pytest.raises(ValueError, match="learning rates"):
+        NoveltyTrainer(BiGANNovelty((8,)), lr=-1.0)
+
+
+def test_ablations_weigh_the_components():
+    torch.manual_seed(0)
+    x = torch.randn(16, 8)
+    full = make_estimator("bigan", (8,))
+    l_g, l_d = full.components(x)
+    torch.testing.assert_close(full.score(x), 0.9 * l_g + 0.1 * l_d)
+    lg_only = make_estimator("bigan_lg", (8,))
+    lg_only.load_state_dict(full.state_dict())
+    torch.testing.assert_close(lg_only.score(x), l_g)
+    ld_only = make_estimator("bigan_ld", (8,))
+    ld_only.load_state_dict(full.state_dict())
+    torch.testing.assert_close(ld_only.score(x), l_d)
+
+
+def test_state_dict_round_trip_keeps_scores_and_normaliser():
+    est = make_estimator("bigan", (8,))
+    trainer = NoveltyTrainer(est)
+    data = torch.randn(256, 8) * 3
+    trainer.fit(data, steps=5, batch_size=32)
+    clone = make_estimator("bigan", (8,))
+    clone.load_state_dict(est.state_dict())
+    torch.testing.assert_close(clone.score(data[:10]), est.score(data[:10]))
+    assert int(clone.obs_norm.count) == 160
+
+
+def test_trainer_fits_vector_data_and_separates_an_outlier_set():
+    from torchrl_adventurer.evaluation import auroc
+
+    torch.manual_seed(0)
+    basis = torch.randn(2, 16)
+    familiar = torch.randn(2000, 2) @ basis  # a 2-d plane in 16-d
+    novel = torch.randn(500, 16)
+    est = make_estimator("bigan", (16,))
+    hist = NoveltyTrainer(est).fit(familiar[:1500], steps=300, batch_size=64)
+    assert hist[-1]["loss_reconstruction"] < hist[0]["loss_reconstruction"]
+    assert auroc(est.score(familiar[1500:]), est.score(novel)) > 0.9
+
+
+def test_trainer_steps_groups_in_order_and_only_their_params():
+    est = make_estimator("bigan", (8,))
+    trainer = NoveltyTrainer(est)
+    assert list(trainer.groups) == ["discriminator", "generator"]
+    enc_before = [p.clone() for p in est.encoder.parameters()]
+    d_group = trainer.groups["discriminator"][0]
+    assert not {id(p) for p in d_group} & {id(p) for p in est.encoder.parameters()}
+    trainer.step(torch.randn(32, 8))
+    assert any(not torch.equal(a, b) for a, b in zip(enc_before, est.encoder.parameters()))
+    assert isinstance(est, NoveltyEstimator)
