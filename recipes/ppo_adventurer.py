@@ -1,0 +1,159 @@
+"""PPO + Adventurer (Liu & Liu, arXiv 2503.18612, Algorithm 1) on the paper's tasks.
+
+    python recipes/ppo_adventurer.py env=montezuma novelty=bigan total_frames=65536 output_dir=runs/mz
+
+Every config key (``torchrl_adventurer.config.PPOConfig``) can be set as key=value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+import tqdm
+from torchrl.objectives import ClipPPOLoss
+from torchrl.record.loggers import get_logger
+
+from torchrl_adventurer.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from torchrl_adventurer.config import parse_overrides
+from torchrl_adventurer.envs import IntrinsicRewardNorm
+from torchrl_adventurer.envs.factory import is_atari, make_env
+from torchrl_adventurer.models import make_models
+from torchrl_adventurer.novelty import NoveltyTrainer
+from torchrl_adventurer.objectives import DualGAE
+from torchrl_adventurer.plotting import plot_runs
+from torchrl_adventurer.training import ExplorationMetrics, estimator_input, make_collector, make_novelty
+
+
+def _truncate_csv(run_dir: Path, last_step: int) -> None:
+    """Drop CSV rows logged after the checkpoint we resume from (no duplicates)."""
+    for f in (run_dir / "csv" / "scalars").rglob("*.csv"):
+        rows = [r for r in f.read_text().splitlines() if r and float(r.split(",")[0]) <= last_step]
+        f.write_text("".join(r + "\n" for r in rows))
+
+
+def _explained_variance(pred: torch.Tensor, target: torch.Tensor) -> float:
+    return float(1 - (target - pred).var() / target.var().clamp_min(1e-8))
+
+
+def main(argv: list[str] | None = None) -> Path:
+    cfg = parse_overrides(sys.argv[1:] if argv is None else argv)
+    out = Path(cfg.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    ckpt = load_checkpoint(cfg.resume) if cfg.resume else None
+    (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+
+    # env -> models -> novelty transforms
+    spec_env = make_env(cfg.env, num_envs=1, seed=cfg.seed)
+    actor, critic = make_models(spec_env.observation_spec, spec_env.action_spec, atari=is_atari(cfg.env))
+    actor, critic = actor.to(cfg.device), critic.to(cfg.device)
+    novelty = make_novelty(cfg, spec_env)
+    spec_env.close()
+    reward_norm = IntrinsicRewardNorm()
+
+    # losses, advantage, optimisers
+    gae = DualGAE(critic, gamma_ext=cfg.gamma_ext, gamma_int=cfg.gamma_int, lmbda=cfg.lmbda, beta=cfg.beta if novelty else 0.0, episodic_intrinsic=cfg.episodic_intrinsic)
+    loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef, critic_coeff=cfg.critic_coef, normalize_advantage=True)
+    optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.lr, eps=1e-5)
+    trainer = NoveltyTrainer(novelty.estimator) if novelty else None
+
+    frames, iteration = 0, 0
+    metrics = ExplorationMetrics()
+    if ckpt is not None:
+        actor.load_state_dict(ckpt["actor"]), critic.load_state_dict(ckpt["critic"]), optim.load_state_dict(ckpt["optim"])
+        reward_norm.load_state_dict(ckpt["reward_norm"])
+        if novelty:
+            novelty.estimator.load_state_dict(ckpt["estimator"]), trainer.load_state_dict(ckpt["novelty_optim"])
+        frames, iteration = int(ckpt["frames"]), int(ckpt["iteration"])
+        metrics.load_state_dict(ckpt["metrics"])
+        set_rng_state(ckpt["rng"])
+        _truncate_csv(out, frames)
+    if frames >= cfg.total_frames:
+        raise ValueError(f"the checkpoint is at {frames} frames already: raise total_frames above it to continue")
+
+    collector = make_collector(cfg, actor, novelty, total_frames=cfg.total_frames - frames)
+    logger = get_logger(cfg.logger, logger_name=str(out), experiment_name="csv" if cfg.logger == "csv" else out.name)
+
+    def checkpoint() -> None:
+        state = {
+            "actor": actor.state_dict(), "critic": critic.state_dict(), "optim": optim.state_dict(),
+            "reward_norm": reward_norm.state_dict(), "frames": frames, "iteration": iteration,
+            "metrics": metrics.state_dict(), "rng": rng_state(), "config": dataclasses.asdict(cfg),
+        }
+        if novelty:
+            state["estimator"], state["novelty_optim"] = novelty.estimator.state_dict(), trainer.state_dict()
+        save_checkpoint(state, out / "checkpoint.pt")
+
+    bar = tqdm.tqdm(total=cfg.total_frames, initial=frames, unit="frames", disable=not cfg.progress)
+    t_start, sps_frames = time.perf_counter(), 0
+    for batch in collector:
+        t_batch = time.perf_counter()
+        batch = batch.to(cfg.device)
+        logs: dict[str, float] = metrics(batch)
+        # intrinsic reward: score the visited states (single) or read the workers' scores (multi), Eq. 5
+        if novelty:
+            if cfg.collector == "single":
+                novelty(batch)
+            batch = reward_norm(batch)
+            b = batch["next", "novelty"]
+            logs.update({"novelty/mean": float(b.mean()), "novelty/intrinsic_reward_mean": float(batch["next", "intrinsic_reward"].mean()),
+                         "novelty/intrinsic_reward_std": float(batch["next", "intrinsic_reward"].std())})
+        else:
+            batch["next", "intrinsic_reward"] = torch.zeros_like(batch["next", "reward"])
+        gae(batch)
+        logs["train/explained_variance_ext"] = _explained_variance(batch["state_value_ext"], batch["value_target_ext"])
+        logs["train/explained_variance_int"] = _explained_variance(batch["state_value_int"], batch["value_target_int"])
+
+        # PPO epochs
+        flat = batch.reshape(-1)
+        mb = flat.shape[0] // cfg.num_minibatches
+        for _ in range(cfg.ppo_epochs):
+            for idx in torch.randperm(flat.shape[0], device=flat.device).split(mb):
+                loss = loss_fn(flat[idx])
+                total = loss["loss_objective"] + loss["loss_critic"] + loss.get("loss_entropy", 0.0)
+                optim.zero_grad(set_to_none=True)
+                total.backward()
+                torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), cfg.max_grad_norm)
+                optim.step()
+        logs.update({f"train/{k}": float(loss[k].detach()) for k in ("loss_objective", "loss_critic", "loss_entropy", "kl_approx", "clip_fraction") if k in loss.keys()})
+
+        # estimator update on the visited states (Algorithm 1, lines 11-17)
+        if novelty:
+            states = estimator_input(cfg, batch).reshape(-1, *novelty.estimator.observation_shape)
+            n = max(1, int(states.shape[0] * cfg.novelty_fraction))
+            for _ in range(cfg.novelty_epochs):
+                sub = states[torch.randperm(states.shape[0])[:n]]
+                for chunk in sub.split(cfg.novelty_batch_size):
+                    est_logs = trainer.step(chunk)
+            logs.update({f"novelty/{k}": v for k, v in est_logs.items()})
+            if hasattr(novelty.estimator, "components"):
+                l_g, l_d = novelty.estimator.components(states[:512])
+                logs["novelty/L_G_mean"], logs["novelty/L_D_mean"] = float(l_g.mean()), float(l_d.mean())
+        collector.update_policy_weights_()
+
+        frames += batch.numel()
+        iteration += 1
+        sps_frames += batch.numel()
+        logs["time/sps"] = sps_frames / (time.perf_counter() - t_start)
+        logs["time/update_s"] = time.perf_counter() - t_batch
+        for k, v in logs.items():
+            logger.log_scalar(k, v, step=frames)
+        bar.update(batch.numel())
+        bar.set_postfix(ret=logs.get("train/episode_return", float("nan")), sps=int(logs["time/sps"]))
+        if iteration % cfg.checkpoint_every == 0:
+            checkpoint()
+    checkpoint()
+    collector.shutdown()
+    bar.close()
+    metrics_to_plot = ["train/episode_return"] + (["train/rooms_visited"] if "ram_cell" in batch["next"].keys() else []) + (["train/success_rate"] if "is_success" in batch["next"].keys() else [])
+    plot_runs([out], out / "curves.png", metrics=tuple(metrics_to_plot))
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,155 @@
+"""Typed recipe configuration with ``key=value`` command-line overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from typing import Literal
+
+__all__ = ["PPOConfig", "parse_overrides"]
+
+
+@dataclass
+class PPOConfig:
+    """PPO + novelty recipe settings. Sources: the paper (alpha, beta), RND
+    (Burda et al. 2018: discounts, two critics, 25 % estimator sub-sample),
+    CleanRL's ``ppo_atari`` / ``ppo_continuous_action`` (PPO numbers)."""
+
+    env: str = "montezuma"
+    """task: montezuma, gravitar, solaris, fetch_pick_and_place, hand_manipulate_block"""
+    novelty: str = "bigan"
+    """novelty estimator by registry name, or ``none`` for plain PPO"""
+    seed: int = 0
+    total_frames: int = 65_536
+    """env steps to collect (agent steps; Atari frameskip 4 inside)"""
+    num_envs: int = 8
+    """envs stepped together (per collector in total)"""
+    rollout_steps: int = 128
+    """steps per env per batch (batch = num_envs * rollout_steps)"""
+    collector: Literal["single", "multi"] = "single"
+    """``single``: one Collector; ``multi``: MultiSyncCollector with ``num_workers`` processes"""
+    num_workers: int = 2
+    device: str = "cpu"
+    """cpu or cuda (models and updates; envs stay on CPU)"""
+    # ---- novelty / intrinsic reward
+    alpha: float = 0.9
+    """weight of L_G in B(s) (Eq. 4, the paper)"""
+    beta: float = 0.3
+    """weight of the intrinsic advantage (the paper)"""
+    gamma_ext: float = 0.999
+    gamma_int: float = 0.99
+    episodic_intrinsic: bool = False
+    novelty_epochs: int = 1
+    """estimator updates per PPO epoch pass over the batch sub-sample"""
+    novelty_fraction: float = 0.25
+    """fraction of each batch the estimator trains on (RND: 25 %)"""
+    novelty_batch_size: int = 256
+    # ---- PPO (CleanRL ppo_atari defaults)
+    lr: float = 2.5e-4
+    ppo_epochs: int = 4
+    num_minibatches: int = 4
+    clip_epsilon: float = 0.1
+    entropy_coef: float = 0.01
+    critic_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    lmbda: float = 0.95
+    # ---- env
+    sticky_prob: float = 0.25
+    """Atari sticky-action probability (Machado et al. 2018)"""
+    max_episode_steps: int = 0
+    """episode cap in agent steps; 0: the env's default (Atari 4500, Fetch 50, Hand 100)"""
+    # ---- output
+    output_dir: str = "runs/adventurer"
+    resume: str = ""
+    """path of a checkpoint to continue from"""
+    checkpoint_every: int = 10
+    """iterations between checkpoints (and one at the end)"""
+    logger: Literal["csv", "tensorboard", "wandb"] = "csv"
+    progress: bool = True
+    """tqdm progress bar over frames"""
+    extra: dict = field(default_factory=dict)
+    """estimator keyword arguments, e.g. ``extra={"latent_dim":32}`` (JSON)"""
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        from .envs.factory import ENV_NAMES
+        from .novelty import estimator_names
+
+        errs = []
+        if self.env not in ENV_NAMES:
+            errs.append(f"env={self.env!r} is not one of {', '.join(ENV_NAMES)}")
+        if self.novelty != "none" and self.novelty not in estimator_names():
+            errs.append(f"novelty={self.novelty!r} is not one of none, {', '.join(estimator_names())}")
+        for name in ("total_frames", "num_envs", "rollout_steps", "num_workers", "ppo_epochs", "num_minibatches", "checkpoint_every", "novelty_batch_size"):
+            if getattr(self, name) <= 0:
+                errs.append(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("alpha", "gamma_ext", "gamma_int", "lmbda", "sticky_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                errs.append(f"{name} must lie in [0, 1], got {getattr(self, name)}")
+        if not 0.0 < self.novelty_fraction <= 1.0:
+            errs.append(f"novelty_fraction must lie in (0, 1], got {self.novelty_fraction}")
+        if self.beta < 0 or self.lr <= 0 or self.max_episode_steps < 0:
+            errs.append("beta must be >= 0, lr > 0 and max_episode_steps >= 0")
+        if self.collector == "multi" and self.num_envs % self.num_workers:
+            errs.append(f"num_envs={self.num_envs} must be a multiple of num_workers={self.num_workers}")
+        if (self.num_envs * self.rollout_steps) % self.num_minibatches:
+            errs.append(f"the batch (num_envs * rollout_steps = {self.num_envs * self.rollout_steps}) must split into num_minibatches={self.num_minibatches}")
+        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
+            errs.append(f"device={self.device!r} must be cpu or cuda")
+        if errs:
+            raise ValueError("bad config: " + "; ".join(errs))
+
+    @property
+    def frames_per_batch(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+
+def _convert(name: str, tp, raw: str):
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        if raw not in typing.get_args(tp):
+            raise ValueError(f"{name}={raw!r}: choose one of {', '.join(typing.get_args(tp))}")
+        return raw
+    if tp is bool:
+        low = raw.lower()
+        if low not in ("true", "false", "1", "0", "yes", "no"):
+            raise ValueError(f"{name}={raw!r}: expected true or false")
+        return low in ("true", "1", "yes")
+    if tp is int:
+        value = float(raw)
+        if not value.is_integer():
+            raise ValueError(f"{name}={raw!r}: expected an integer")
+        return int(value)
+    if tp is float:
+        return float(raw)
+    if tp is dict or origin is dict:
+        value = json.loads(raw)
+        if not isinstance(value, dict):
+            raise ValueError(f"{name}={raw!r}: expected a JSON object")
+        return value
+    return raw
+
+
+def parse_overrides(args: list[str], base: PPOConfig | None = None) -> PPOConfig:
+    """Apply ``key=value`` arguments to a config; unknown keys and bad values raise.
+
+    >>> parse_overrides(["env=fetch_pick_and_place", "total_frames=4096", "progress=false"]).total_frames
+    4096
+    """
+    hints = typing.get_type_hints(PPOConfig)
+    values = dataclasses.asdict(base) if base is not None else {}
+    for arg in args:
+        if "=" not in arg:
+            raise ValueError(f"argument {arg!r} is not key=value")
+        key, raw = arg.split("=", 1)
+        if key not in hints:
+            raise ValueError(f"unknown config key {key!r}; known keys: {', '.join(hints)}")
+        try:
+            values[key] = _convert(key, hints[key], raw)
+        except (ValueError, json.JSONDecodeError) as e:
+            raise ValueError(f"bad value for {key}: {e}") from None
+    return PPOConfig(**values)

@@ -1,0 +1,64 @@
+"""Learning curves from run folders (the CSV scalars TorchRL's CSVLogger writes)."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["read_scalar", "plot_runs"]
+
+
+def read_scalar(run_dir: str | Path, metric: str) -> np.ndarray:
+    """``[[step, value], ...]`` of one metric of one run (empty if never logged)."""
+    path = Path(run_dir) / "csv" / "scalars" / f"{metric}.csv"
+    if not path.is_file():
+        return np.zeros((0, 2))
+    rows = [line.split(",") for line in path.read_text().splitlines() if line.strip()]
+    return np.array([[float(a), float(b)] for a, b in rows]).reshape(-1, 2)
+
+
+def _label(run_dir: Path) -> str:
+    cfg = run_dir / "config.json"
+    if cfg.is_file():
+        c = json.loads(cfg.read_text())
+        return f"{c.get('env', '?')} / {c.get('novelty', '?')}"
+    return run_dir.name
+
+
+def plot_runs(run_dirs: list[str | Path], out_png: str | Path, metrics: tuple[str, ...] = ("train/episode_return",), points: int = 50) -> Path:
+    """Mean and std band over the runs (seeds) sharing a label, one panel per metric."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups: dict[str, list[Path]] = defaultdict(list)
+    for d in map(Path, run_dirs):
+        groups[_label(d)].append(d)
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 3.5), squeeze=False)
+    for ax, metric in zip(axes[0], metrics):
+        for label, dirs in sorted(groups.items()):
+            curves = [c for c in (read_scalar(d, metric) for d in dirs) if len(c)]
+            if not curves:
+                continue
+            hi = min(c[-1, 0] for c in curves)
+            lo = max(c[0, 0] for c in curves)
+            grid = np.linspace(lo, hi, points) if hi > lo else np.array([lo])
+            ys = np.stack([np.interp(grid, c[:, 0], c[:, 1]) for c in curves])
+            mean, std = ys.mean(0), ys.std(0)
+            ax.plot(grid, mean, label=f"{label} (n={len(curves)})")
+            ax.fill_between(grid, mean - std, mean + std, alpha=0.25)
+        ax.set_xlabel("frames")
+        ax.set_title(metric)
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
+    return out_png

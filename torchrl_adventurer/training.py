@@ -1,0 +1,96 @@
+"""Factories and helpers of the PPO recipe, importable by tests and users."""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import EnvBase, TransformedEnv
+
+from .config import PPOConfig
+from .envs.factory import is_atari, make_env, novelty_key
+from .envs.novelty import NoveltyTransform
+from .novelty import make_estimator
+
+__all__ = ["ExplorationMetrics", "make_novelty", "make_collector", "make_worker_env", "estimator_input"]
+
+
+def make_novelty(cfg: PPOConfig, env: EnvBase) -> NoveltyTransform | None:
+    """The configured estimator wrapped in a :class:`NoveltyTransform` (``None`` for plain PPO).
+
+    Atari estimators see the newest frame (``last_frames=1``, RND's choice)."""
+    if cfg.novelty == "none":
+        return None
+    key = novelty_key(cfg.env)
+    shape = tuple(env.observation_spec[key].shape[-3:] if is_atari(cfg.env) else env.observation_spec[key].shape[-1:])
+    kwargs = dict(cfg.extra)
+    if cfg.novelty == "bigan":
+        kwargs.setdefault("alpha", cfg.alpha)
+    if is_atari(cfg.env):
+        shape = (1, *shape[1:])
+    estimator = make_estimator(cfg.novelty, shape, **kwargs)
+    return NoveltyTransform(estimator, in_keys=[key], last_frames=1 if is_atari(cfg.env) else None)
+
+
+def estimator_input(cfg: PPOConfig, batch: TensorDictBase) -> torch.Tensor:
+    """The visited states of a batch, as the estimator reads them."""
+    obs = batch.get(("next", novelty_key(cfg.env)))
+    return obs[..., -1:, :, :] if is_atari(cfg.env) else obs
+
+
+def make_worker_env(cfg: PPOConfig, worker: int, num_envs: int, novelty: NoveltyTransform | None) -> EnvBase:
+    """A worker's envs; with ``novelty`` the estimator scores inside the worker."""
+    env = make_env(cfg.env, num_envs=num_envs, seed=cfg.seed + 1000 * worker, sticky_prob=cfg.sticky_prob, max_episode_steps=cfg.max_episode_steps or None)
+    if novelty is not None:
+        env = TransformedEnv(env, NoveltyTransform(novelty.estimator, in_keys=novelty.in_keys, last_frames=novelty.last_frames))
+    return env
+
+
+def make_collector(cfg: PPOConfig, actor, novelty: NoveltyTransform | None, *, total_frames: int):
+    """``single``: a ``Collector`` (novelty is scored on the collected batch by the
+    recipe). ``multi``: a ``MultiSyncCollector`` whose workers score novelty in
+    their envs with the estimator's weights in shared memory, so every
+    optimiser step (in place) is what the workers use for their next batch."""
+    if cfg.collector == "single":
+        env = make_worker_env(cfg, 0, cfg.num_envs, None)
+        return Collector(env, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device=cfg.device, storing_device="cpu", env_device="cpu")
+    if novelty is not None:
+        novelty.estimator.share_memory()
+    per_worker = cfg.num_envs // cfg.num_workers
+    fns = [functools.partial(make_worker_env, cfg, w, per_worker, novelty) for w in range(cfg.num_workers)]
+    return MultiSyncCollector(fns, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device="cpu", storing_device="cpu", cat_results=0)
+
+
+class ExplorationMetrics:
+    """Episode returns, success rates and (Montezuma) rooms / RAM cells visited so far."""
+
+    def __init__(self):
+        self.rooms: set[int] = set()
+        self.cells: set[tuple[int, int, int]] = set()
+
+    def state_dict(self) -> dict:
+        return {"rooms": sorted(self.rooms), "cells": [list(c) for c in sorted(self.cells)]}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rooms = set(state["rooms"])
+        self.cells = {tuple(c) for c in state["cells"]}
+
+    def __call__(self, batch: TensorDictBase) -> dict[str, float]:
+        nxt = batch.get("next")
+        done = nxt.get("done").squeeze(-1)
+        out: dict[str, float] = {}
+        if done.any():
+            out["train/episode_return"] = float(nxt.get("episode_reward").squeeze(-1)[done].mean())
+            out["train/episodes"] = float(done.sum())
+            if "is_success" in nxt.keys():
+                out["train/success_rate"] = float(nxt.get("is_success").reshape(done.shape)[done].float().mean())
+        if "ram_cell" in nxt.keys():
+            cells = nxt.get("ram_cell").reshape(-1, 3).tolist()
+            self.cells.update(map(tuple, cells))
+            self.rooms.update(c[0] for c in cells)
+            out["train/rooms_visited"] = float(len(self.rooms))
+            out["train/cells_visited"] = float(len(self.cells))
+        return out
+
