@@ -51,13 +51,18 @@ def make_worker_env(cfg: PPOConfig, worker: int, num_envs: int, novelty: Novelty
 def make_collector(cfg: PPOConfig, actor, novelty: NoveltyTransform | None, *, total_frames: int):
     """``single``: a ``Collector`` (novelty is scored on the collected batch by the
     recipe). ``multi``: a ``MultiSyncCollector`` whose workers score novelty in
-    their envs with the estimator's weights in shared memory, so every
-    optimiser step (in place) is what the workers use for their next batch."""
+    their envs with the estimator's weights in shared memory (workers are
+    forked), so every in-place optimiser step is what the workers use for
+    their next batch."""
     if cfg.collector == "single":
         env = make_worker_env(cfg, 0, cfg.num_envs, None)
         return Collector(env, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device=cfg.device, storing_device="cpu", env_device="cpu")
     if novelty is not None:
+        # Workers must hold the very storages the trainer updates: share them,
+        # and fork the workers (spawn would pickle the estimator by value, and
+        # cannot pickle spectral-norm parametrizations at all).
         novelty.estimator.share_memory()
+        torch.multiprocessing.set_start_method("fork", force=True)
     per_worker = cfg.num_envs // cfg.num_workers
     fns = [functools.partial(make_worker_env, cfg, w, per_worker, novelty) for w in range(cfg.num_workers)]
     return MultiSyncCollector(fns, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device="cpu", storing_device="cpu", cat_results=0)

@@ -1,0 +1,89 @@
+"""Smoke runs of recipes/ppo_adventurer.py on real envs with tiny budgets."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_adventurer.checkpoint import load_checkpoint
+from torchrl_adventurer.config import parse_overrides
+from torchrl_adventurer.envs.factory import ENV_NAMES, make_env
+from torchrl_adventurer.models import make_models
+from torchrl_adventurer.novelty import NoveltyTrainer
+from torchrl_adventurer.training import estimator_input, make_collector, make_novelty
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["num_envs=2", "rollout_steps=32", "num_minibatches=2", "ppo_epochs=1", "progress=false", "novelty_batch_size=16"]
+SMALL_NETS = 'extra={"latent_dim": 8, "hidden": 32, "channels": [8, 8, 8]}'
+
+
+def _recipe():
+    spec = importlib.util.spec_from_file_location("ppo_adventurer", ROOT / "recipes" / "ppo_adventurer.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _run(tmp_path, *args):
+    return _recipe().main([*TINY, f"output_dir={tmp_path}", SMALL_NETS, *args])
+
+
+@pytest.mark.parametrize("env", ENV_NAMES)
+def test_recipe_runs_on_every_env(env, tmp_path):
+    out = _run(tmp_path, f"env={env}", "total_frames=128")
+    assert (out / "checkpoint.pt").is_file() and (out / "curves.png").is_file()
+    returns = (out / "csv" / "scalars" / "novelty" / "L_G_mean.csv").read_text().splitlines()
+    assert len(returns) == 2  # two batches of 64 frames
+    assert json.loads((out / "config.json").read_text())["env"] == env
+    ckpt = load_checkpoint(out / "checkpoint.pt")
+    assert ckpt["frames"] == 128 and "estimator" in ckpt
+
+
+def test_plain_ppo_and_resume_continue_the_curves(tmp_path):
+    out = _run(tmp_path, "env=fetch_pick_and_place", "novelty=none", "total_frames=128", "checkpoint_every=1")
+    sps = out / "csv" / "scalars" / "time" / "sps.csv"
+    assert [r.split(",")[0] for r in sps.read_text().splitlines()] == ["64", "128"]
+    _run(tmp_path, "env=fetch_pick_and_place", "novelty=none", "total_frames=256", f"resume={out / 'checkpoint.pt'}")
+    assert [r.split(",")[0] for r in sps.read_text().splitlines()] == ["64", "128", "192", "256"]
+    assert load_checkpoint(out / "checkpoint.pt")["frames"] == 256
+    with pytest.raises(ValueError, match="already"):
+        _run(tmp_path, "env=fetch_pick_and_place", "novelty=none", "total_frames=256", f"resume={out / 'checkpoint.pt'}")
+
+
+def test_multi_collector_recipe_runs(tmp_path):
+    out = _run(tmp_path, "env=montezuma", "collector=multi", "num_workers=2", "total_frames=128")
+    assert load_checkpoint(out / "checkpoint.pt")["frames"] == 128
+
+
+def test_multi_collector_workers_use_the_trainers_estimator(tmp_path):
+    cfg = parse_overrides([*TINY, "env=montezuma", "collector=multi", "num_workers=2", "total_frames=192", SMALL_NETS])
+    env = make_env(cfg.env)
+    actor, _ = make_models(env.observation_spec, env.action_spec, atari=True)
+    novelty = make_novelty(cfg, env)
+    trainer = NoveltyTrainer(novelty.estimator)
+    collector = make_collector(cfg, actor, novelty, total_frames=cfg.total_frames)
+    try:
+        for i, batch in enumerate(collector):
+            states = estimator_input(cfg, batch)
+            torch.testing.assert_close(batch["next", "novelty"].squeeze(-1), novelty.estimator.score(states), rtol=1e-4, atol=1e-5)
+            before = novelty.estimator.score(states)
+            trainer.step(states.reshape(-1, 1, 84, 84))  # the trainer's update, in the main process
+            assert not torch.allclose(before, novelty.estimator.score(states))  # it changed the scores
+    finally:
+        collector.shutdown()
+    assert i == 2
+
+
+def test_bad_config_values_raise_clear_errors():
+    with pytest.raises(ValueError, match="unknown config key 'evn'"):
+        parse_overrides(["evn=montezuma"])
+    with pytest.raises(ValueError, match="novelty='bogus'"):
+        parse_overrides(["novelty=bogus"])
+    with pytest.raises(ValueError, match="collector"):
+        parse_overrides(["collector=threads"])
+    with pytest.raises(ValueError, match="multiple of num_workers"):
+        parse_overrides(["collector=multi", "num_envs=3", "num_workers=2"])
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint("/nonexistent/checkpoint.pt")
