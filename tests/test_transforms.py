@@ -3,7 +3,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
-from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv, DiscreteActionConvMockEnvNumpy
+from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
 
 from torchrl_adventurer.envs import IntrinsicRewardNorm, NoveltyTransform
 from torchrl_adventurer.novelty import make_estimator
@@ -53,15 +53,14 @@ def test_forward_on_batch_equals_per_step_scores():
     assert root["novelty"].shape == (6, 1)
 
 
-def test_image_env_newest_frame_and_shape_check():
-    base = DiscreteActionConvMockEnvNumpy()
-    key = "pixels"
-    c, h, w = base.observation_spec[key].shape[-3:]
-    est = make_estimator("bigan", (1, h, w), channels=(4, 4, 4), hidden=16, latent_dim=4) if h >= 36 else None
-    if est is None:  # the conv mock is small: use the MLP variant through a nested env check instead
-        pytest.skip("conv mock env frames are smaller than the conv trunk")
-    env = TransformedEnv(base, NoveltyTransform(est, in_keys=[key], last_frames=1))
+def test_real_atari_env_scores_the_newest_frame():
+    from torchrl_adventurer.envs.factory import make_single_env
+
+    est = make_estimator("bigan", (1, 84, 84), channels=(8, 8, 8), hidden=32, latent_dim=8)
+    env = TransformedEnv(make_single_env("montezuma"), NoveltyTransform(est, in_keys=["pixels"], last_frames=1))
     check_env_specs(env)
+    td = env.rollout(4)
+    torch.testing.assert_close(td["next", "novelty"].squeeze(-1), est.score(td["next", "pixels"][..., -1:, :, :]))
 
 
 def test_wrong_estimator_shape_fails_when_specs_are_built():
