@@ -21,12 +21,12 @@ from torchrl.record.loggers import get_logger
 from torchrl_adventurer.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from torchrl_adventurer.config import parse_overrides
 from torchrl_adventurer.envs import IntrinsicRewardNorm
-from torchrl_adventurer.envs.factory import is_atari, make_env
+from torchrl_adventurer.envs.factory import is_atari, make_env, make_single_env
 from torchrl_adventurer.models import make_models
 from torchrl_adventurer.novelty import NoveltyTrainer
 from torchrl_adventurer.objectives import DualGAE
 from torchrl_adventurer.plotting import plot_runs
-from torchrl_adventurer.training import ExplorationMetrics, estimator_input, make_collector, make_novelty
+from torchrl_adventurer.training import ExplorationMetrics, estimator_input, evaluate, make_collector, make_novelty
 
 
 def _truncate_csv(run_dir: Path, last_step: int) -> None:
@@ -77,6 +77,7 @@ def main(argv: list[str] | None = None) -> Path:
         raise ValueError(f"the checkpoint is at {frames} frames already: raise total_frames above it to continue")
 
     collector = make_collector(cfg, actor, novelty, total_frames=cfg.total_frames - frames)
+    eval_env = make_single_env(cfg.env, seed=cfg.seed + 10_000, sticky_prob=cfg.sticky_prob, max_episode_steps=cfg.max_episode_steps or None) if cfg.eval_every else None
     logger = get_logger(cfg.logger, logger_name=str(out), experiment_name="csv" if cfg.logger == "csv" else out.name)
 
     def checkpoint() -> None:
@@ -145,6 +146,9 @@ def main(argv: list[str] | None = None) -> Path:
             logger.log_scalar(k, v, step=frames)
         bar.update(batch.numel())
         bar.set_postfix(ret=logs.get("train/episode_return", float("nan")), sps=int(logs["time/sps"]))
+        if eval_env is not None and iteration % cfg.eval_every == 0:
+            for k, v in evaluate(cfg, actor, eval_env).items():
+                logger.log_scalar(k, v, step=frames)
         if iteration % cfg.checkpoint_every == 0:
             checkpoint()
     checkpoint()

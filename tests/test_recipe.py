@@ -42,7 +42,10 @@ def test_recipe_runs_on_every_env(env, tmp_path):
 
 
 def test_plain_ppo_and_resume_continue_the_curves(tmp_path):
-    out = _run(tmp_path, "env=fetch_pick_and_place", "novelty=none", "total_frames=128", "checkpoint_every=1")
+    out = _run(tmp_path, "env=fetch_pick_and_place", "novelty=none", "total_frames=128", "checkpoint_every=1", "eval_every=1")
+    evals = (out / "csv" / "scalars" / "eval" / "episode_length.csv").read_text().splitlines()
+    assert [float(r.split(",")[1]) for r in evals] == [50.0, 50.0]  # Fetch episodes last 50 steps
+    assert (out / "csv" / "scalars" / "eval" / "success.csv").is_file()
     sps = out / "csv" / "scalars" / "time" / "sps.csv"
     assert [r.split(",")[0] for r in sps.read_text().splitlines()] == ["64", "128"]
     _run(tmp_path, "env=fetch_pick_and_place", "novelty=none", "total_frames=256", f"resume={out / 'checkpoint.pt'}")
@@ -50,6 +53,17 @@ def test_plain_ppo_and_resume_continue_the_curves(tmp_path):
     assert load_checkpoint(out / "checkpoint.pt")["frames"] == 256
     with pytest.raises(ValueError, match="already"):
         _run(tmp_path, "env=fetch_pick_and_place", "novelty=none", "total_frames=256", f"resume={out / 'checkpoint.pt'}")
+
+
+def test_plot_curves_script_draws_several_runs(tmp_path):
+    a = _run(tmp_path / "a", "env=fetch_pick_and_place", "total_frames=128", "seed=0")
+    b = _run(tmp_path / "b", "env=fetch_pick_and_place", "total_frames=128", "seed=1")
+    spec = importlib.util.spec_from_file_location("plot_curves", ROOT / "recipes" / "plot_curves.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    png = tmp_path / "curves.png"
+    mod.main([str(a), str(b), "--out", str(png), "--metrics", "time/sps", "novelty/mean"])
+    assert png.stat().st_size > 10_000
 
 
 def test_multi_collector_recipe_runs(tmp_path):

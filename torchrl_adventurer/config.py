@@ -60,6 +60,11 @@ class PPOConfig:
     """Atari sticky-action probability (Machado et al. 2018)"""
     max_episode_steps: int = 0
     """episode cap in agent steps; 0: the env's default (Atari 4500, Fetch 50, Hand 100)"""
+    # ---- evaluation
+    eval_every: int = 10
+    """iterations between evaluation episodes (deterministic policy); 0: never"""
+    eval_max_steps: int = 1000
+    """step cap of an evaluation episode"""
     # ---- output
     output_dir: str = "runs/adventurer"
     resume: str = ""
@@ -94,6 +99,8 @@ class PPOConfig:
             errs.append(f"novelty_fraction must lie in (0, 1], got {self.novelty_fraction}")
         if self.beta < 0 or self.lr <= 0 or self.max_episode_steps < 0:
             errs.append("beta must be >= 0, lr > 0 and max_episode_steps >= 0")
+        if self.eval_every < 0 or self.eval_max_steps <= 0:
+            errs.append("eval_every must be >= 0 and eval_max_steps > 0")
         if self.collector == "multi" and self.num_envs % self.num_workers:
             errs.append(f"num_envs={self.num_envs} must be a multiple of num_workers={self.num_workers}")
         if (self.num_envs * self.rollout_steps) % self.num_minibatches:

@@ -14,7 +14,7 @@ from .envs.factory import is_atari, make_env, novelty_key
 from .envs.novelty import NoveltyTransform
 from .novelty import make_estimator
 
-__all__ = ["ExplorationMetrics", "make_novelty", "make_collector", "make_worker_env", "estimator_input"]
+__all__ = ["ExplorationMetrics", "evaluate", "make_novelty", "make_collector", "make_worker_env", "estimator_input"]
 
 
 def make_novelty(cfg: PPOConfig, env: EnvBase) -> NoveltyTransform | None:
@@ -66,6 +66,22 @@ def make_collector(cfg: PPOConfig, actor, novelty: NoveltyTransform | None, *, t
     per_worker = cfg.num_envs // cfg.num_workers
     fns = [functools.partial(make_worker_env, cfg, w, per_worker, novelty) for w in range(cfg.num_workers)]
     return MultiSyncCollector(fns, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device="cpu", storing_device="cpu", cat_results=0)
+
+
+@torch.no_grad()
+def evaluate(cfg: PPOConfig, actor, env: EnvBase) -> dict[str, float]:
+    """One episode of the deterministic policy (mode of the action distribution),
+    capped at ``eval_max_steps``: ``eval/episode_return``, ``eval/episode_length``
+    and, for robotics, ``eval/success``."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(cfg.eval_max_steps, actor, break_when_any_done=True)
+    nxt = td.get("next")
+    out = {"eval/episode_return": float(nxt.get("reward").sum()), "eval/episode_length": float(td.shape[-1])}
+    if "is_success" in nxt.keys():
+        out["eval/success"] = float(nxt.get("is_success")[-1].float().max())
+    return out
 
 
 class ExplorationMetrics:
