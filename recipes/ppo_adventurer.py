@@ -20,7 +20,7 @@ from torchrl.record.loggers import get_logger
 
 from torchrl_adventurer.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from torchrl_adventurer.config import parse_overrides
-from torchrl_adventurer.envs import IntrinsicRewardNorm
+from torchrl_adventurer.envs import IntrinsicReturnNorm, IntrinsicRewardNorm
 from torchrl_adventurer.envs.factory import is_atari, make_env, make_single_env
 from torchrl_adventurer.models import make_models
 from torchrl_adventurer.novelty import NoveltyTrainer
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> Path:
     actor, critic = actor.to(cfg.device), critic.to(cfg.device)
     novelty = make_novelty(cfg, spec_env)
     spec_env.close()
-    reward_norm = IntrinsicRewardNorm()
+    reward_norm = IntrinsicRewardNorm() if cfg.intrinsic_norm == "eq5" else IntrinsicReturnNorm(gamma=cfg.gamma_int)
 
     # losses, advantage, optimisers
     gae = DualGAE(critic, gamma_ext=cfg.gamma_ext, gamma_int=cfg.gamma_int, lmbda=cfg.lmbda, beta=cfg.beta if novelty else 0.0, episodic_intrinsic=cfg.episodic_intrinsic)

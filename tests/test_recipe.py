@@ -101,3 +101,16 @@ def test_bad_config_values_raise_clear_errors():
         parse_overrides(["collector=multi", "num_envs=3", "num_workers=2"])
     with pytest.raises(FileNotFoundError):
         load_checkpoint("/nonexistent/checkpoint.pt")
+
+
+@pytest.mark.parametrize("novelty", ["bigan_lg", "bigan_ld", "rnd", "vae", "gaex"])
+def test_recipe_swaps_estimators_by_name(novelty, tmp_path):
+    out = _run(tmp_path, "env=montezuma", f"novelty={novelty}", "total_frames=128")
+    ckpt = load_checkpoint(out / "checkpoint.pt")
+    assert ckpt["config"]["novelty"] == novelty and ckpt["frames"] == 128
+    assert (out / "csv" / "scalars" / "novelty" / "mean.csv").is_file()
+
+
+def test_recipe_with_rnd_reward_normalisation(tmp_path):
+    out = _run(tmp_path, "env=fetch_pick_and_place", "novelty=rnd", "intrinsic_norm=rnd", "total_frames=128")
+    assert "filter_state" in load_checkpoint(out / "checkpoint.pt")["reward_norm"]

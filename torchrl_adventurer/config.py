@@ -41,6 +41,8 @@ class PPOConfig:
     gamma_ext: float = 0.999
     gamma_int: float = 0.99
     episodic_intrinsic: bool = False
+    intrinsic_norm: Literal["eq5", "rnd"] = "eq5"
+    """``eq5``: the paper's (B - mu(B) + mu(r_e)) / sigma(B); ``rnd``: B / running std of the discounted intrinsic return (RND)"""
     novelty_epochs: int = 1
     """estimator updates per PPO epoch pass over the batch sub-sample"""
     novelty_fraction: float = 0.25
