@@ -98,8 +98,8 @@ def main(argv: list[str] | None = None) -> Path:
         logs: dict[str, float] = metrics(batch)
         # intrinsic reward: score the visited states (single) or read the workers' scores (multi), Eq. 5
         if novelty:
-            if cfg.collector == "single":
-                novelty(batch)
+            if cfg.collector == "single" and not cfg.resettable:
+                novelty(batch)  # score the whole batch at once; otherwise the envs did
             batch = reward_norm(batch)
             b = batch["next", "novelty"]
             logs.update({"novelty/mean": float(b.mean()), "novelty/intrinsic_reward_mean": float(batch["next", "intrinsic_reward"].mean()),

@@ -114,3 +114,14 @@ def test_recipe_swaps_estimators_by_name(novelty, tmp_path):
 def test_recipe_with_rnd_reward_normalisation(tmp_path):
     out = _run(tmp_path, "env=fetch_pick_and_place", "novelty=rnd", "intrinsic_norm=rnd", "total_frames=128")
     assert "filter_state" in load_checkpoint(out / "checkpoint.pt")["reward_norm"]
+
+
+@pytest.mark.parametrize("env, collector", [("fetch_pick_and_place", "single"), ("montezuma", "multi")])
+def test_resettable_recipe_starts_episodes_from_memory(env, collector, tmp_path):
+    out = _run(tmp_path, f"env={env}", f"collector={collector}", "num_workers=2", "resettable=true", "memory_size=4",
+               "max_episode_steps=10", "rollout_steps=16", "total_frames=128")
+    rows = (out / "csv" / "scalars" / "train" / "episodes_from_memory.csv").read_text().splitlines()
+    fractions = [float(r.split(",")[1]) for r in rows]
+    assert fractions[0] == 0.0  # first epoch: plain resets
+    assert max(fractions[1:]) > 0.5  # later epochs: episodes start from the memory
+    assert (out / "csv" / "scalars" / "novelty" / "memory_max.csv").is_file()

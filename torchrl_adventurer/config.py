@@ -62,6 +62,12 @@ class PPOConfig:
     """Atari sticky-action probability (Machado et al. 2018)"""
     max_episode_steps: int = 0
     """episode cap in agent steps; 0: the env's default (Atari 4500, Fetch 50, Hand 100)"""
+    # ---- resettable premise (Appendix A)
+    resettable: bool = False
+    """start episodes from the most novel states of the previous epoch (one epoch = one batch)"""
+    memory_size: int = 64
+    """K, states kept per epoch and collector process"""
+    memory_weighting: Literal["uniform", "novelty"] = "uniform"
     # ---- evaluation
     eval_every: int = 10
     """iterations between evaluation episodes (deterministic policy); 0: never"""
@@ -91,7 +97,7 @@ class PPOConfig:
             errs.append(f"env={self.env!r} is not one of {', '.join(ENV_NAMES)}")
         if self.novelty != "none" and self.novelty not in estimator_names():
             errs.append(f"novelty={self.novelty!r} is not one of none, {', '.join(estimator_names())}")
-        for name in ("total_frames", "num_envs", "rollout_steps", "num_workers", "ppo_epochs", "num_minibatches", "checkpoint_every", "novelty_batch_size"):
+        for name in ("total_frames", "num_envs", "rollout_steps", "num_workers", "ppo_epochs", "num_minibatches", "checkpoint_every", "novelty_batch_size", "memory_size"):
             if getattr(self, name) <= 0:
                 errs.append(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("alpha", "gamma_ext", "gamma_int", "lmbda", "sticky_prob"):
@@ -101,6 +107,8 @@ class PPOConfig:
             errs.append(f"novelty_fraction must lie in (0, 1], got {self.novelty_fraction}")
         if self.beta < 0 or self.lr <= 0 or self.max_episode_steps < 0:
             errs.append("beta must be >= 0, lr > 0 and max_episode_steps >= 0")
+        if self.resettable and self.novelty == "none":
+            errs.append("resettable=true needs a novelty estimator (novelty=none has no novelty to rank states by)")
         if self.eval_every < 0 or self.eval_max_steps <= 0:
             errs.append("eval_every must be >= 0 and eval_max_steps > 0")
         if self.collector == "multi" and self.num_envs % self.num_workers:

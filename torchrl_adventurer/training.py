@@ -7,10 +7,11 @@ import functools
 import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import Compose, EnvBase, TransformedEnv
 
 from .config import PPOConfig
 from .envs.factory import is_atari, make_env, novelty_key
+from .envs.memory import NoveltyMemory, ResetToNovelState
 from .envs.novelty import NoveltyTransform
 from .novelty import make_estimator
 
@@ -40,11 +41,29 @@ def estimator_input(cfg: PPOConfig, batch: TensorDictBase) -> torch.Tensor:
     return obs[..., -1:, :, :] if is_atari(cfg.env) else obs
 
 
+def _copy(novelty: NoveltyTransform) -> NoveltyTransform:
+    return NoveltyTransform(novelty.estimator, in_keys=novelty.in_keys, last_frames=novelty.last_frames)
+
+
+def _resettable(env: EnvBase, novelty: NoveltyTransform, memory: NoveltyMemory) -> EnvBase:
+    return TransformedEnv(env, Compose(_copy(novelty), ResetToNovelState(memory)))
+
+
 def make_worker_env(cfg: PPOConfig, worker: int, num_envs: int, novelty: NoveltyTransform | None) -> EnvBase:
-    """A worker's envs; with ``novelty`` the estimator scores inside the worker."""
-    env = make_env(cfg.env, num_envs=num_envs, seed=cfg.seed + 1000 * worker, sticky_prob=cfg.sticky_prob, max_episode_steps=cfg.max_episode_steps or None)
+    """A worker's envs; with ``novelty`` the estimator scores inside the worker.
+
+    With ``cfg.resettable`` each single env scores novelty and carries a
+    ``ResetToNovelState`` sharing the worker's :class:`NoveltyMemory`, whose
+    epoch is the worker's share of one collector batch."""
+    kwargs = dict(num_envs=num_envs, seed=cfg.seed + 1000 * worker, sticky_prob=cfg.sticky_prob, max_episode_steps=cfg.max_episode_steps or None)
+    if cfg.resettable:
+        if novelty is None:
+            raise ValueError("resettable=true needs a novelty estimator")
+        memory = NoveltyMemory(cfg.memory_size, weighting=cfg.memory_weighting, epoch_length=num_envs * cfg.rollout_steps, seed=cfg.seed + worker)
+        return make_env(cfg.env, wrap_single=functools.partial(_resettable, novelty=novelty, memory=memory), **kwargs)
+    env = make_env(cfg.env, **kwargs)
     if novelty is not None:
-        env = TransformedEnv(env, NoveltyTransform(novelty.estimator, in_keys=novelty.in_keys, last_frames=novelty.last_frames))
+        env = TransformedEnv(env, _copy(novelty))
     return env
 
 
@@ -55,7 +74,7 @@ def make_collector(cfg: PPOConfig, actor, novelty: NoveltyTransform | None, *, t
     forked), so every in-place optimiser step is what the workers use for
     their next batch."""
     if cfg.collector == "single":
-        env = make_worker_env(cfg, 0, cfg.num_envs, None)
+        env = make_worker_env(cfg, 0, cfg.num_envs, novelty if cfg.resettable else None)
         return Collector(env, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device=cfg.device, storing_device="cpu", env_device="cpu")
     if novelty is not None:
         # Workers must hold the very storages the trainer updates: share them,
@@ -107,6 +126,12 @@ class ExplorationMetrics:
             out["train/episodes"] = float(done.sum())
             if "is_success" in nxt.keys():
                 out["train/success_rate"] = float(nxt.get("is_success").reshape(done.shape)[done].float().mean())
+        if "reset_from_memory" in nxt.keys():
+            flags = nxt.get("reset_from_memory").reshape(done.shape)
+            if done.any():
+                out["train/episodes_from_memory"] = float(flags[done].float().mean())
+            mem = nxt.get("memory_novelty")[..., -1, :].reshape(-1, 3)  # last step of each env
+            out["novelty/memory_min"], out["novelty/memory_mean"], out["novelty/memory_max"] = (float(v) for v in mem.mean(0))
         if "ram_cell" in nxt.keys():
             cells = nxt.get("ram_cell").reshape(-1, 3).tolist()
             self.cells.update(map(tuple, cells))

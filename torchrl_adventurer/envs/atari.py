@@ -104,8 +104,13 @@ class AtariFrames(gym.Wrapper):
         return self._obs(), reward, terminated, truncated, info
 
     # ---- snapshots (the resettable premise): ALE state + what the wrapper adds
+    def _env_id(self) -> str:
+        spec = self.env.spec
+        return spec.id if spec is not None else type(self.env.unwrapped).__name__
+
     def snapshot(self) -> dict:
         return {
+            "env_id": self._env_id(),
             "ale_state": self.ale.cloneState(include_rng=True),
             "frames": self._frames.copy(),
             "t": self._t,
@@ -118,6 +123,8 @@ class AtariFrames(gym.Wrapper):
         The ALE screen is stale right after ``restoreState``, so the frame
         stack stored with the snapshot is what the agent sees.
         """
+        if state.get("env_id") != self._env_id():
+            raise ValueError(f"snapshot of {state.get('env_id')!r} cannot be restored into {self._env_id()!r}")
         self.ale.restoreState(state["ale_state"])
         self._frames[:] = state["frames"]
         self._t = int(state["t"])

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
-from torchrl.envs import EnvBase, GymWrapper, RewardSum, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs import EnvBase, GymWrapper, RewardSum, SerialEnv, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 
 from .atari import ATARI_GAMES, make_atari_gym
@@ -38,11 +39,26 @@ def make_single_env(name: str, *, seed: int = 0, sticky_prob: float = 0.25, max_
     return env
 
 
-def make_env(name: str, *, num_envs: int = 1, seed: int = 0, sticky_prob: float = 0.25, max_episode_steps: int | None = None) -> EnvBase:
+def _wrapped(fn: Callable[[], EnvBase], wrap: Callable[[EnvBase], EnvBase]) -> EnvBase:
+    return wrap(fn())
+
+
+def make_env(
+    name: str,
+    *,
+    num_envs: int = 1,
+    seed: int = 0,
+    sticky_prob: float = 0.25,
+    max_episode_steps: int | None = None,
+    wrap_single: Callable[[EnvBase], EnvBase] | None = None,
+) -> EnvBase:
     """``num_envs`` copies in a ``SerialEnv`` (seeds ``seed .. seed + num_envs - 1``),
-    with ``episode_reward`` (RewardSum) and ``step_count`` (StepCounter)."""
+    with ``episode_reward`` (RewardSum). ``wrap_single`` is applied to each
+    single env first (per-env transforms such as ``ResetToNovelState``)."""
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     fns = [functools.partial(make_single_env, name, seed=seed + i, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps) for i in range(num_envs)]
+    if wrap_single is not None:
+        fns = [functools.partial(_wrapped, fn, wrap_single) for fn in fns]
     base = SerialEnv(num_envs, fns) if num_envs > 1 else fns[0]()
     return TransformedEnv(base, RewardSum(in_keys=["reward"], out_keys=["episode_reward"]))

@@ -32,32 +32,39 @@ class FlatGoalObservation(gym.ObservationWrapper):
         return np.concatenate([np.asarray(obs[k], np.float32).ravel() for k in self.KEYS])
 
     # ---- snapshots (the resettable premise)
+    def _env_id(self) -> str:
+        return self.env.spec.id if self.env.spec else type(self.env.unwrapped).__name__
+
     def snapshot(self) -> dict:
+        """MuJoCo's full integration state (``mj_getState`` with ``mjSTATE_INTEGRATION``:
+        time, qpos, qvel, act, solver warm start, ctrl, applied forces, mocap pos /
+        quat, eq_active, userdata), the goal and the TimeLimit step counter. The
+        warm start and ctrl matter: without them a replay drifts after a few steps."""
+        import mujoco
+
         u = self.env.unwrapped
-        data = u.data
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(u.model, spec))
+        mujoco.mj_getState(u.model, u.data, state, spec)
+        tl = _time_limit(self.env)
         return {
-            "env_id": self.env.spec.id if self.env.spec else type(u).__name__,
-            "qpos": data.qpos.copy(), "qvel": data.qvel.copy(), "act": data.act.copy(),
-            "mocap_pos": data.mocap_pos.copy(), "mocap_quat": data.mocap_quat.copy(),
-            "time": float(data.time), "goal": np.array(u.goal, copy=True),
-            "elapsed_steps": _time_limit(self.env)._elapsed_steps if _time_limit(self.env) else None,
+            "env_id": self._env_id(),
+            "mj_state": state,
+            "goal": np.array(u.goal, copy=True),
+            "elapsed_steps": -1 if tl is None or tl._elapsed_steps is None else int(tl._elapsed_steps),
         }
 
     def restore(self, state: dict) -> np.ndarray:
         import mujoco
 
         u = self.env.unwrapped
-        env_id = self.env.spec.id if self.env.spec else type(u).__name__
-        if state["env_id"] != env_id:
-            raise ValueError(f"snapshot of {state['env_id']!r} cannot be restored into {env_id!r}")
-        data = u.data
-        data.qpos[:], data.qvel[:], data.act[:] = state["qpos"], state["qvel"], state["act"]
-        data.mocap_pos[:], data.mocap_quat[:] = state["mocap_pos"], state["mocap_quat"]
-        data.time = state["time"]
+        if state.get("env_id") != self._env_id():
+            raise ValueError(f"snapshot of {state.get('env_id')!r} cannot be restored into {self._env_id()!r}")
+        mujoco.mj_setState(u.model, u.data, state["mj_state"], mujoco.mjtState.mjSTATE_INTEGRATION)
         u.goal = np.array(state["goal"], copy=True)
-        mujoco.mj_forward(u.model, data)
+        mujoco.mj_forward(u.model, u.data)
         tl = _time_limit(self.env)
-        if tl is not None and state["elapsed_steps"] is not None:
+        if tl is not None and state["elapsed_steps"] >= 0:
             tl._elapsed_steps = state["elapsed_steps"]
         return self.observation(u._get_obs())
 

@@ -26,6 +26,7 @@ from contextlib import contextmanager
 import torch
 from tensordict import TensorDict
 from torch import nn
+from torch.nn.utils import parametrize
 
 __all__ = [
     "NoveltyEstimator",
@@ -164,7 +165,8 @@ class NoveltyEstimator(nn.Module):
         was_training = self.training
         self.eval()
         try:
-            yield
+            with parametrize.cached():  # spectral-norm weights computed once per call
+                yield
         finally:
             self.train(was_training)
 

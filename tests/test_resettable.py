@@ -1,0 +1,107 @@
+"""Issue 5: novelty memory, snapshots and reset-to-novel-state."""
+
+import random
+
+import pytest
+import torch
+from torchrl.envs import Compose, GymEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs, step_mdp
+
+from torchrl_adventurer.envs import NoveltyTransform
+from torchrl_adventurer.envs.factory import make_single_env
+from torchrl_adventurer.envs.memory import NoveltyMemory, ResetToNovelState
+from torchrl_adventurer.envs.snapshot import SnapshotError, restore, snapshot
+from torchrl_adventurer.novelty import make_estimator
+
+
+def _play(env, td, actions, key):
+    obs, rewards = [], []
+    for a in actions:
+        td.set("action", torch.as_tensor(a))
+        out = env.step(td)
+        obs.append(out["next", key].clone())
+        rewards.append(float(out["next", "reward"]))
+        assert not out["next", "done"].any(), "pick a shorter replay"
+        td = step_mdp(out)
+    return obs, rewards
+
+
+@pytest.mark.parametrize("name, key", [("montezuma", "pixels"), ("fetch_pick_and_place", "observation")])
+def test_restore_then_replay_is_exactly_deterministic(name, key):
+    env = make_single_env(name, seed=3)
+    rng = random.Random(0)
+    sample = (lambda: rng.randrange(env.action_spec.space.n)) if name == "montezuma" else (lambda: [rng.uniform(-1, 1) for _ in range(4)])
+    td = env.reset()
+    warmup = [sample() for _ in range(15)]
+    _, _ = _play(env, td, warmup, key)
+    td = env.reset()
+    _play(env, td, warmup, key)  # any state: the end of a warm-up
+    state = snapshot(env)
+    here = env._env.restore(state)  # the observation at the snapshot
+    actions = [sample() for _ in range(25)]
+    td0 = restore(env, state)
+    first_obs, first_rew = _play(env, td0.clone(), actions, key)
+    # play on elsewhere, then restore and replay the same actions
+    _play(env, td0.clone(), [sample() for _ in range(5)], key)
+    td1 = restore(env, state)
+    assert torch.equal(td1[key], td0[key])
+    again_obs, again_rew = _play(env, td1, actions, key)
+    assert first_rew == again_rew
+    assert all(torch.equal(a, b) for a, b in zip(first_obs, again_obs))
+    assert here is not None
+
+
+def test_snapshot_refused_by_another_env_and_unsupported_envs_fail_early():
+    mz, grav = make_single_env("montezuma"), make_single_env("gravitar")
+    mz.reset(), grav.reset()
+    with pytest.raises(ValueError, match="cannot be restored into"):
+        restore(grav, snapshot(mz))
+    fetch, hand = make_single_env("fetch_pick_and_place"), make_single_env("hand_manipulate_block")
+    fetch.reset(), hand.reset()
+    with pytest.raises(ValueError, match="cannot be restored into"):
+        restore(hand, snapshot(fetch))
+    plain = GymEnv("Pendulum-v1")
+    with pytest.raises(SnapshotError, match="cannot snapshot"):
+        snapshot(plain)
+    est = make_estimator("bigan", (3,), hidden=16, latent_dim=4)
+    with pytest.raises(SnapshotError, match="cannot snapshot"):
+        TransformedEnv(plain, Compose(NoveltyTransform(est), ResetToNovelState(NoveltyMemory(4)))).observation_spec
+
+
+def test_memory_keeps_the_true_top_k_and_rotates():
+    rng = random.Random(1)
+    mem = NoveltyMemory(10, epoch_length=100)
+    stream = [(rng.random(), i) for i in range(100)]
+    for b, s in stream:
+        mem.add(b, s)
+        mem.tick()
+    top = sorted(stream, reverse=True)[:10]
+    assert mem.previous_items() == top and len(mem) == 0 and mem.epochs == 1
+    assert {mem.sample()[0] for _ in range(200)} <= {s for _, s in top}
+    lo, mean, hi = mem.stats()
+    assert lo == top[-1][0] and hi == top[0][0]
+    weighted = NoveltyMemory(2, weighting="novelty", seed=0)
+    weighted.add(0.0, "dull"), weighted.add(10.0, "novel")
+    weighted.rotate()
+    draws = [weighted.sample()[0] for _ in range(200)]
+    assert draws.count("novel") > 190
+    with pytest.raises(IndexError, match="empty"):
+        NoveltyMemory(3).sample()
+
+
+def test_from_epoch_one_resets_start_from_memory_states():
+    env = make_single_env("fetch_pick_and_place", seed=0)
+    est = make_estimator("bigan", tuple(env.observation_spec["observation"].shape), hidden=16, latent_dim=4)
+    mem = NoveltyMemory(5, epoch_length=60, seed=0)
+    env = TransformedEnv(env, Compose(NoveltyTransform(est), ResetToNovelState(mem)))
+    check_env_specs(env)  # (its rollout also feeds the memory)
+    mem.rotate()
+    mem._previous = []  # start clean: first epoch
+    epoch0 = env.rollout(60, break_when_any_done=False)
+    assert not epoch0["reset_from_memory"].any()  # plain resets in the first epoch
+    assert mem.previous_size == 5  # rotated after 60 steps
+    kept_obs = [restore(env, s)["observation"] for _, s in mem.previous_items()]
+    for _ in range(3):
+        td = env.reset()
+        assert td["reset_from_memory"].all()
+        assert any(torch.equal(td["observation"], o) for o in kept_obs)
