@@ -112,9 +112,9 @@ class BiGANNovelty(NoveltyEstimator):
         shape = self.observation_shape
         if self.is_image:
             feat = conv_out_dim(shape, channels)
-            self.encoder = nn.Sequential(conv_trunk(shape[0], channels, act=_lrelu), nn.Linear(feat, latent_dim))
+            self.encoder = nn.Sequential(conv_trunk(shape[0], channels, hw=shape[1:], act=_lrelu), nn.Linear(feat, latent_dim))
             self.generator = ConvDecoder(latent_dim, shape, channels)
-            self.d_x = nn.Sequential(conv_trunk(shape[0], channels, wrap=sn, act=_lrelu), sn(nn.Linear(feat, hidden)), _lrelu())
+            self.d_x = nn.Sequential(conv_trunk(shape[0], channels, hw=shape[1:], wrap=sn, act=_lrelu), sn(nn.Linear(feat, hidden)), _lrelu())
         else:
             (dim,) = shape
             self.encoder = mlp([dim, hidden, hidden, latent_dim], act=_lrelu)

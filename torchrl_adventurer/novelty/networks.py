@@ -15,25 +15,33 @@ def _identity(m: nn.Module) -> nn.Module:
     return m
 
 
-# (kernel, stride) of the three conv layers, as in Mnih et al. 2015 / RND.
-_CONV = ((8, 4), (4, 2), (3, 1))
+# (kernel, stride) of the three conv layers: Mnih et al. 2015 / RND for frames of
+# at least 36 x 36 (84 x 84 Atari), a smaller-kernel stack for 16-35 px (CIFAR's 32 x 32).
+_CONV_LARGE = ((8, 4), (4, 2), (3, 1))
+_CONV_SMALL = ((4, 2), (4, 2), (3, 1))
 
 
-def conv_shapes(hw: tuple[int, int]) -> list[tuple[int, int]]:
+def conv_layers(hw: Sequence[int]) -> tuple[tuple[int, int], ...]:
+    if min(hw) >= 36:
+        return _CONV_LARGE
+    if min(hw) >= 16:
+        return _CONV_SMALL
+    raise ValueError(f"images of size {tuple(hw)} are too small for the conv trunk (need at least 16 x 16)")
+
+
+def conv_shapes(hw: Sequence[int]) -> list[tuple[int, int]]:
     """Spatial sizes after each conv layer of :func:`conv_trunk`."""
     sizes = [tuple(hw)]
-    for k, s in _CONV:
+    for k, s in conv_layers(hw):
         h, w = sizes[-1]
         sizes.append(((h - k) // s + 1, (w - k) // s + 1))
-    if min(sizes[-1]) < 1:
-        raise ValueError(f"images of size {hw} are too small for the conv trunk (need at least 36 x 36)")
     return sizes
 
 
-def conv_trunk(in_ch: int, channels: Sequence[int], *, wrap: Wrap = _identity, act: Callable[[], nn.Module]) -> nn.Sequential:
+def conv_trunk(in_ch: int, channels: Sequence[int], *, wrap: Wrap = _identity, act: Callable[[], nn.Module], hw: Sequence[int] = (84, 84)) -> nn.Sequential:
     layers: list[nn.Module] = []
     c = in_ch
-    for out, (k, s) in zip(channels, _CONV):
+    for out, (k, s) in zip(channels, conv_layers(hw)):
         layers += [wrap(nn.Conv2d(c, out, k, s)), act()]
         c = out
     layers.append(nn.Flatten())
@@ -57,11 +65,12 @@ class ConvDecoder(nn.Module):
         self.fc = nn.Sequential(*fc)
         ups: list[nn.Module] = []
         chans = list(channels[::-1]) + [c_out]
-        for i, (k, s) in enumerate(reversed(_CONV)):
+        conv = conv_layers((h, w))
+        for i, (k, s) in enumerate(reversed(conv)):
             src, dst = sizes[-1 - i], sizes[-2 - i]
             pad = (dst[0] - ((src[0] - 1) * s + k), dst[1] - ((src[1] - 1) * s + k))
             ups.append(nn.ConvTranspose2d(chans[i], chans[i + 1], k, s, output_padding=pad))
-            if i < len(_CONV) - 1:
+            if i < len(conv) - 1:
                 ups.append(nn.ReLU())
         self.deconv = nn.Sequential(*ups)
 
