@@ -1,0 +1,80 @@
+"""Score and train throughput (states/s) of every estimator, in one run.
+
+    python benchmarks/estimators.py --json estimators.json          # full
+    python benchmarks/estimators.py --quick --json /tmp/est.json    # under a minute
+
+Inputs: the newest Atari frame (1 x 84 x 84 uint8) and FetchPickAndPlace-sized
+vectors (31 floats), batch 256, default estimator settings. ``score`` runs under
+``torch.inference_mode``; ``train`` is one ``NoveltyTrainer.step``. Ratios are to
+RND measured in the same run. Prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+
+import torch
+
+from torchrl_adventurer.novelty import NoveltyTrainer, make_estimator
+
+NAMES = ["bigan", "bigan_lg", "bigan_ld", "rnd", "vae", "gaex"]
+SHAPES = {"image": (1, 84, 84), "vector": (31,)}
+
+
+def _rate(fn, batch: int, seconds: float) -> float:
+    fn()  # warm-up
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds or n < 2:
+        fn()
+        n += 1
+    return n * batch / (time.perf_counter() - t0)
+
+
+def measure(name: str, shape: tuple[int, ...], *, batch: int = 256, seconds: float = 3.0) -> dict[str, float]:
+    torch.manual_seed(0)
+    est = make_estimator(name, shape)
+    obs = torch.randint(0, 256, (batch, *shape), dtype=torch.uint8) if len(shape) == 3 else torch.randn(batch, *shape)
+    trainer = NoveltyTrainer(est)
+    trainer.step(obs)  # normaliser initialised, as in use
+
+    def score():
+        with torch.inference_mode():
+            est.score(obs)
+
+    return {"score_per_s": _rate(score, batch, seconds), "train_per_s": _rate(lambda: trainer.step(obs), batch, seconds)}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--json", default=None, help="write results here")
+    p.add_argument("--quick", action="store_true", help="0.5 s per measurement")
+    p.add_argument("--batch", type=int, default=256)
+    args = p.parse_args(argv)
+    seconds = 0.5 if args.quick else 3.0
+    res: dict = {kind: {} for kind in SHAPES}
+    for kind, shape in SHAPES.items():
+        for name in NAMES:
+            res[kind][name] = measure(name, shape, batch=args.batch, seconds=seconds)
+        ref = res[kind]["rnd"]
+        for name in NAMES:
+            r = res[kind][name]
+            r["score_vs_rnd"] = r["score_per_s"] / ref["score_per_s"]
+            r["train_vs_rnd"] = r["train_per_s"] / ref["train_per_s"]
+    res["meta"] = {"batch": args.batch, "threads": torch.get_num_threads(), "torch": torch.__version__, "machine": platform.machine(), "quick": args.quick}
+    lines = ["| input | estimator | score states/s | x RND | train states/s | x RND |", "|---|---|---|---|---|---|"]
+    for kind in SHAPES:
+        for name in NAMES:
+            r = res[kind][name]
+            lines.append(f"| {kind} | {name} | {r['score_per_s']:,.0f} | {r['score_vs_rnd']:.2f} | {r['train_per_s']:,.0f} | {r['train_vs_rnd']:.2f} |")
+    print("\n".join(lines))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+    return res
+
+
+if __name__ == "__main__":
+    main()

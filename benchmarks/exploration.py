@@ -1,0 +1,125 @@
+"""Exploration benchmark: PPO vs PPO + RND vs Adventurer (with and without the
+resettable premise), several seeds, IQM with bootstrap confidence intervals.
+
+    python benchmarks/exploration.py run --env montezuma --frames 500000 --seeds 0 1 2
+    python benchmarks/exploration.py run --env fetch_pick_and_place --frames 100000 --seeds 0 1 2
+    python benchmarks/exploration.py aggregate --env montezuma --out runs/exploration/montezuma.json
+    python benchmarks/exploration.py run --quick ...                       # 2,048 frames a run
+
+Each (env, method, seed) is one run folder under --root; ``run`` skips finished
+runs and resumes unfinished ones from their checkpoint, so the grid can be
+spread over several sessions. ``aggregate`` reads every run's CSV metrics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+METHODS = {
+    "ppo": ["novelty=none"],
+    "ppo_rnd": ["novelty=rnd", "intrinsic_norm=rnd"],
+    "adventurer": ["novelty=bigan"],
+    "adventurer_reset": ["novelty=bigan", "resettable=true"],
+}
+FINAL = {  # metric -> how a run's final value is read
+    "montezuma": ["train/rooms_visited", "train/cells_visited", "train/episode_return"],
+    "fetch_pick_and_place": ["train/success_rate", "train/episode_return"],
+}
+
+
+def run_dir(root: Path, env: str, method: str, seed: int) -> Path:
+    return root / env / method / f"seed{seed}"
+
+
+def run_one(root: Path, env: str, method: str, seed: int, frames: int, extra: list[str]) -> str:
+    from torchrl_adventurer.checkpoint import load_checkpoint
+
+    out = run_dir(root, env, method, seed)
+    ckpt = out / "checkpoint.pt"
+    args = [f"env={env}", f"seed={seed}", f"total_frames={frames}", f"output_dir={out}", "progress=false", *METHODS[method], *extra]
+    if ckpt.is_file():
+        done = int(load_checkpoint(ckpt)["frames"])
+        if done >= frames:
+            return "done"
+        args.append(f"resume={ckpt}")
+    subprocess.run([sys.executable, str(ROOT / "recipes" / "ppo_adventurer.py"), *args], check=True, cwd=ROOT)
+    return "ran"
+
+
+def _final(run: Path, metric: str) -> float | None:
+    from torchrl_adventurer.plotting import read_scalar
+
+    rows = read_scalar(run, metric)
+    if not len(rows):
+        return None
+    tail = rows[-10:, 1] if metric.endswith(("episode_return", "success_rate")) else rows[-1:, 1]
+    return float(tail.mean())
+
+
+def aggregate(root: Path, env: str) -> dict:
+    from torchrl.collectors import bootstrap_estimate
+
+    res: dict = {}
+    for method in METHODS:
+        runs = sorted((root / env / method).glob("seed*"))
+        if not runs:
+            continue
+        res[method] = {"seeds": len(runs)}
+        for metric in FINAL.get(env, ["train/episode_return"]):
+            vals = [v for v in (_final(r, metric) for r in runs) if v is not None]
+            if not vals:
+                continue
+            est = bootstrap_estimate(torch.tensor(vals, dtype=torch.float64), statistic="iqm", generator=torch.Generator().manual_seed(0))
+            res[method][metric] = {"iqm": float(est["estimate"]), "ci_low": float(est["ci_low"]), "ci_high": float(est["ci_high"]), "per_seed": vals}
+    return res
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("command", choices=["run", "aggregate"])
+    p.add_argument("--env", default="montezuma")
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--frames", type=int, default=500_000)
+    p.add_argument("--root", default="runs/exploration")
+    p.add_argument("--out", default=None, help="aggregate: JSON path (a PNG of curves is written beside it)")
+    p.add_argument("--quick", action="store_true", help="2,048 frames, small rollouts")
+    p.add_argument("extra", nargs="*", help="more recipe key=value overrides")
+    args = p.parse_args(argv)
+    root = Path(args.root)
+    extra = list(args.extra)
+    if args.quick:
+        args.frames = 2048
+        extra += ["num_envs=4", "rollout_steps=64", "eval_every=0"]
+    if args.command == "run":
+        status = {f"{m}/seed{s}": run_one(root, args.env, m, s, args.frames, extra) for m in args.methods for s in args.seeds}
+        print(json.dumps(status))
+        return status
+    res = aggregate(root, args.env)
+    out = Path(args.out or root / f"{args.env}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=2))
+    from torchrl_adventurer.plotting import plot_runs
+
+    runs = [r for m in METHODS for r in sorted((root / args.env / m).glob("seed*"))]
+    if runs:
+        plot_runs(runs, out.with_suffix(".png"), metrics=tuple(FINAL.get(args.env, ["train/episode_return"])))
+    lines = ["| method | seeds | " + " | ".join(FINAL.get(args.env, [])) + " |", "|---|---|" + "---|" * len(FINAL.get(args.env, []))]
+    for method, r in res.items():
+        cells = [f"{r[m]['iqm']:.2f} [{r[m]['ci_low']:.2f}, {r[m]['ci_high']:.2f}]" if m in r else "-" for m in FINAL.get(args.env, [])]
+        lines.append(f"| {method} | {r['seeds']} | " + " | ".join(cells) + " |")
+    print("\n".join(lines))
+    return res
+
+
+if __name__ == "__main__":
+    main()

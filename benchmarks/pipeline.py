@@ -1,0 +1,103 @@
+"""Collection + update SPS of PPO, PPO + RND and PPO + Adventurer on Montezuma,
+the env-only bound (random policy, same vectorisation), scaling with num_envs,
+and peak memory. Every configuration runs in its own process.
+
+    python benchmarks/pipeline.py --json pipeline.json          # full: 16 envs x 128 steps, 4 epochs x 4 minibatches
+    python benchmarks/pipeline.py --quick --json /tmp/pipe.json # under a minute or two
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _env_only(num_envs: int, batches: int, steps: int) -> dict:
+    from torchrl.collectors import Collector
+
+    from torchrl_adventurer.envs.factory import make_env
+
+    collector = Collector(make_env("montezuma", num_envs=num_envs), None, frames_per_batch=num_envs * steps, total_frames=num_envs * steps * (batches + 1))
+    it = iter(collector)
+    next(it)  # warm-up batch
+    t0, frames = time.perf_counter(), 0
+    for batch in it:
+        frames += batch.numel()
+    collector.shutdown()
+    return {"sps": frames / (time.perf_counter() - t0)}
+
+
+def _recipe(novelty: str, num_envs: int, batches: int, steps: int) -> dict:
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import ppo_adventurer
+
+    with tempfile.TemporaryDirectory() as out:
+        ppo_adventurer.main([f"novelty={novelty}", "env=montezuma", f"num_envs={num_envs}", f"rollout_steps={steps}", f"total_frames={num_envs * steps * batches}",
+                             f"output_dir={out}", "progress=false", "eval_every=0", "checkpoint_every=1000"])
+        rows = (Path(out) / "csv" / "scalars" / "time" / "sps.csv").read_text().splitlines()
+    return {"sps": float(rows[-1].split(",")[1])}
+
+
+def _child(spec: dict) -> None:
+    import torch
+
+    torch.manual_seed(0)
+    fn = _env_only if spec["kind"] == "env_only" else _recipe
+    args = {k: v for k, v in spec.items() if k != "kind"}
+    res = fn(**args)
+    res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print("RESULT " + json.dumps(res))
+
+
+def run(spec: dict) -> dict:
+    proc = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True, cwd=ROOT)
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return {**spec, **json.loads(line[7:])}
+    raise RuntimeError(f"benchmark child {spec} failed:\n{proc.stderr[-3000:]}")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--json", default=None)
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        _child(json.loads(args.child))
+        return {}
+    steps, batches = (32, 2) if args.quick else (128, 4)
+    envs = 4 if args.quick else 16
+    res: dict = {"settings": {"rollout_steps": steps, "batches": batches, "num_envs": envs, "ppo": "4 epochs x 4 minibatches"}}
+    res["env_only"] = run({"kind": "env_only", "num_envs": envs, "batches": batches, "steps": steps})
+    res["methods"] = {name: run({"kind": "recipe", "novelty": nov, "num_envs": envs, "batches": batches, "steps": steps}) for name, nov in (("ppo", "none"), ("ppo_rnd", "rnd"), ("ppo_adventurer", "bigan"))}
+    for r in res["methods"].values():
+        r["fraction_of_env_only"] = r["sps"] / res["env_only"]["sps"]
+    res["methods"]["ppo_adventurer"]["vs_ppo_rnd"] = res["methods"]["ppo_adventurer"]["sps"] / res["methods"]["ppo_rnd"]["sps"]
+    scale = [1, 2] if args.quick else [1, 2, 4, 8, 16]
+    res["scaling"] = {
+        "env_only": {n: run({"kind": "env_only", "num_envs": n, "batches": batches, "steps": steps})["sps"] for n in scale},
+        "ppo_adventurer": {n: run({"kind": "recipe", "novelty": "bigan", "num_envs": n, "batches": batches, "steps": steps})["sps"] for n in scale},
+    }
+    lines = ["| method | SPS | fraction of env-only | peak RSS MB |", "|---|---|---|---|", f"| env only (random policy) | {res['env_only']['sps']:.0f} | 1.00 | {res['env_only']['peak_rss_mb']:.0f} |"]
+    for name, r in res["methods"].items():
+        lines.append(f"| {name} | {r['sps']:.0f} | {r['fraction_of_env_only']:.2f} | {r['peak_rss_mb']:.0f} |")
+    lines += ["", "| num_envs | " + " | ".join(map(str, scale)) + " |", "|---|" + "---|" * len(scale)]
+    for name, row in res["scaling"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{row[n]:.0f}" for n in scale) + " |")
+    print("\n".join(lines))
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    return res
+
+
+if __name__ == "__main__":
+    main()
