@@ -46,7 +46,7 @@ class NoveltyMemory:
     Examples:
         >>> mem = NoveltyMemory(2)
         >>> for b, s in [(0.1, "a"), (0.5, "b"), (0.3, "c")]:
-        ...     mem.add(b, s)
+        ...     _ = mem.add(b, s)
         >>> sorted(s for _, s in mem.current_items())
         ['b', 'c']
         >>> mem.rotate(); mem.sample()[0] in ("b", "c")
