@@ -9,7 +9,7 @@ from torchrl.data import Composite
 from torchrl.modules import ActorValueOperator, ProbabilisticActor, TanhNormal
 from torch.distributions import Categorical
 
-from .modules import DualValueHead
+from .modules import make_dual_critic
 
 __all__ = ["make_models", "AtariTrunk"]
 
@@ -47,7 +47,7 @@ def make_models(observation_spec: Composite, action_spec, *, atari: bool, hidden
         n_actions = int(action_spec.space.n)
         common = TensorDictModule(AtariTrunk(observation_spec["pixels"].shape[-3]), in_keys=["pixels"], out_keys=["hidden"])
         policy_head = TensorDictModule(_orthogonal(nn.Linear(512, n_actions), 0.01), in_keys=["hidden"], out_keys=["logits"])
-        value_head = TensorDictModule(DualValueHead(_orthogonal(nn.Linear(512, 2), 1.0)), in_keys=["hidden"], out_keys=["state_value_ext", "state_value_int", "state_value"])
+        value_head = make_dual_critic(_orthogonal(nn.Linear(512, 2), 1.0), in_keys=["hidden"])
         policy = ProbabilisticActor(policy_head, in_keys=["logits"], spec=action_spec, distribution_class=Categorical, return_log_prob=True)
         avo = ActorValueOperator(common, policy, value_head)
         return avo.get_policy_operator(), avo.get_value_operator()
@@ -63,5 +63,5 @@ def make_models(observation_spec: Composite, action_spec, *, atari: bool, hidden
         distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high}, return_log_prob=True,
     )
     critic_net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), _orthogonal(nn.Linear(hidden, 2), 1.0))
-    critic = TensorDictModule(DualValueHead(critic_net), in_keys=["observation"], out_keys=["state_value_ext", "state_value_int", "state_value"])
+    critic = make_dual_critic(critic_net, in_keys=["observation"])
     return actor, critic

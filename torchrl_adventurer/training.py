@@ -25,12 +25,11 @@ def make_novelty(cfg: PPOConfig, env: EnvBase) -> NoveltyTransform | None:
     if cfg.novelty == "none":
         return None
     key = novelty_key(cfg.env)
-    shape = tuple(env.observation_spec[key].shape[-3:] if is_atari(cfg.env) else env.observation_spec[key].shape[-1:])
+    obs_shape = tuple(env.observation_spec[key].shape)
+    shape = (1, *obs_shape[-2:]) if is_atari(cfg.env) else obs_shape[-1:]
     kwargs = dict(cfg.extra)
     if cfg.novelty == "bigan":
         kwargs.setdefault("alpha", cfg.alpha)
-    if is_atari(cfg.env):
-        shape = (1, *shape[1:])
     estimator = make_estimator(cfg.novelty, shape, **kwargs)
     return NoveltyTransform(estimator, in_keys=[key], last_frames=1 if is_atari(cfg.env) else None)
 

@@ -67,6 +67,7 @@ class NoveltyMemory:
         self._counter = itertools.count()
         self._current: list[tuple[float, int, Any]] = []
         self._previous: list[tuple[float, Any]] = []
+        self._stats = (0.0, 0.0, 0.0)
         self._steps = 0
         self.epochs = 0
 
@@ -102,6 +103,8 @@ class NoveltyMemory:
 
     def rotate(self) -> None:
         self._previous = self.current_items()
+        bs = [b for b, _ in self._previous]
+        self._stats = (min(bs), sum(bs) / len(bs), max(bs)) if bs else (0.0, 0.0, 0.0)
         self._current = []
         self._steps = 0
         self.epochs += 1
@@ -124,11 +127,9 @@ class NoveltyMemory:
         return s, b
 
     def stats(self) -> tuple[float, float, float]:
-        """min / mean / max novelty of the previous epoch's memory (zeros when empty)."""
-        if not self._previous:
-            return 0.0, 0.0, 0.0
-        bs = [b for b, _ in self._previous]
-        return min(bs), sum(bs) / len(bs), max(bs)
+        """min / mean / max novelty of the previous epoch's memory (zeros when empty;
+        computed at :meth:`rotate`, since the envs read it every step)."""
+        return self._stats
 
 
 class ResetToNovelState(Transform):

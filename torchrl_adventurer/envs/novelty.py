@@ -126,7 +126,49 @@ class NoveltyTransform(Transform):
         return observation_spec
 
 
-class IntrinsicRewardNorm(Transform):
+class _RunningNorm(Transform):
+    """Shared by the intrinsic-reward normalisers: a sample count, a ``frozen``
+    flag (buffers, so ``state_dict`` carries them), the parallel mean / variance
+    update and the reward spec of the output key."""
+
+    def __init__(self, in_keys: list[NestedKey], out_keys: list[NestedKey]):
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("frozen", torch.zeros((), dtype=torch.bool))
+
+    def freeze(self):
+        """Stop updating the statistics (evaluation, or a loaded normaliser)."""
+        self.frozen.fill_(True)
+        return self
+
+    def unfreeze(self):
+        self.frozen.fill_(False)
+        return self
+
+    def _fold(self, values: torch.Tensor, mean: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
+        """Fold ``values`` into the running ``mean`` / ``var`` buffers (Chan et al.)
+        and the count; returns the batch's weight ``n / (count + n)``."""
+        n = values.numel()
+        tot = self.count + n
+        w = n / tot
+        delta = values.mean() - mean
+        var.copy_(var * (1 - w) + values.var(unbiased=False) * w + delta.pow(2) * w * (1 - w))
+        mean += delta * w
+        self.count.copy_(tot)
+        return w
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
+
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        ref = next(iter(reward_spec.values(True, True)), None)
+        shape = ref.shape if ref is not None else (*self.parent.batch_size, 1)
+        device = ref.device if ref is not None else None
+        reward_spec[self.out_keys[0]] = Unbounded(shape=shape, dtype=torch.float32, device=device)
+        return reward_spec
+
+
+class IntrinsicRewardNorm(_RunningNorm):
     """Intrinsic reward of Eq. 5 (Liu & Liu, arXiv 2503.18612)::
 
         r_i = (B - mu(B) + mu(r_e)) / sigma(B)
@@ -183,22 +225,11 @@ class IntrinsicRewardNorm(Transform):
             raise ValueError(f"clip must be positive or None, got {clip}")
         self.min_std = float(min_std)
         self.clip = clip
-        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
         self.register_buffer("novelty_mean", torch.zeros((), dtype=torch.float64))
         self.register_buffer("novelty_var", torch.ones((), dtype=torch.float64))
         self.register_buffer("reward_mean", torch.zeros((), dtype=torch.float64))
-        self.register_buffer("frozen", torch.zeros((), dtype=torch.bool))
 
     # ---------------------------------------------------------- statistics
-    def freeze(self) -> IntrinsicRewardNorm:
-        """Stop updating the statistics (evaluation, or a loaded normaliser)."""
-        self.frozen.fill_(True)
-        return self
-
-    def unfreeze(self) -> IntrinsicRewardNorm:
-        self.frozen.fill_(False)
-        return self
-
     @property
     def novelty_std(self) -> torch.Tensor:
         return self.novelty_var.sqrt().clamp_min(self.min_std)
@@ -216,16 +247,10 @@ class IntrinsicRewardNorm(Transform):
         self._check(novelty, reward)
         b = novelty.detach().double().reshape(-1)
         r = reward.detach().double().reshape(-1)
-        n = b.numel()
-        if n == 0:
+        if b.numel() == 0:
             return
-        tot = self.count + n
-        w = n / tot
-        delta = b.mean() - self.novelty_mean
-        self.novelty_var.copy_(self.novelty_var * (1 - w) + b.var(unbiased=False) * w + delta.pow(2) * w * (1 - w))
-        self.novelty_mean += delta * w
+        w = self._fold(b, self.novelty_mean, self.novelty_var)
         self.reward_mean += (r.mean() - self.reward_mean) * w
-        self.count.copy_(tot)
 
     def normalize(self, novelty: torch.Tensor) -> torch.Tensor:
         """Eq. 5 with the current statistics."""
@@ -241,9 +266,6 @@ class IntrinsicRewardNorm(Transform):
         next_tensordict.set(self.out_keys[0], self.normalize(novelty))
         return next_tensordict
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return tensordict_reset
-
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         src = tensordict.get("next") if "next" in tensordict.keys() else tensordict
         for key in self.in_keys:
@@ -256,16 +278,6 @@ class IntrinsicRewardNorm(Transform):
             self._check(novelty, reward)
         src.set(self.out_keys[0], self.normalize(novelty))
         return tensordict
-
-    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
-        ref = None
-        for key in reward_spec.keys(True, True):
-            ref = reward_spec[key]
-            break
-        shape = ref.shape if ref is not None else (*self.parent.batch_size, 1)
-        device = ref.device if ref is not None else None
-        reward_spec[self.out_keys[0]] = Unbounded(shape=shape, dtype=torch.float32, device=device)
-        return reward_spec
 
     def extra_repr(self) -> str:
         return f"in_keys={self.in_keys}, out_keys={self.out_keys}, count={int(self.count)}"

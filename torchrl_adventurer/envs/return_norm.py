@@ -7,13 +7,13 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data.tensor_specs import Composite, Unbounded
-from torchrl.envs.transforms import Transform
+
+from .novelty import _RunningNorm
 
 __all__ = ["IntrinsicReturnNorm"]
 
 
-class IntrinsicReturnNorm(Transform):
+class IntrinsicReturnNorm(_RunningNorm):
     """RND's normalisation (Burda et al. 2018): ``r_i = B / sigma(R_i)``.
 
     ``R_i`` is a running discounted sum of the novelty per env,
@@ -63,19 +63,9 @@ class IntrinsicReturnNorm(Transform):
             raise ValueError(f"gamma must lie in [0, 1], got {gamma}")
         self.gamma = float(gamma)
         self.min_std = float(min_std)
-        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
         self.register_buffer("return_mean", torch.zeros((), dtype=torch.float64))
         self.register_buffer("return_var", torch.ones((), dtype=torch.float64))
         self.register_buffer("filter_state", torch.zeros(0, dtype=torch.float64))
-        self.register_buffer("frozen", torch.zeros((), dtype=torch.bool))
-
-    def freeze(self) -> IntrinsicReturnNorm:
-        self.frozen.fill_(True)
-        return self
-
-    def unfreeze(self) -> IntrinsicReturnNorm:
-        self.frozen.fill_(False)
-        return self
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         key = prefix + "filter_state"
@@ -104,13 +94,7 @@ class IntrinsicReturnNorm(Transform):
             state = self.gamma * state + b[:, t]
             returns[:, t] = state
         self.filter_state.copy_(state)
-        n = returns.numel()
-        tot = self.count + n
-        w = n / tot
-        delta = returns.mean() - self.return_mean
-        self.return_var.copy_(self.return_var * (1 - w) + returns.var(unbiased=False) * w + delta.pow(2) * w * (1 - w))
-        self.return_mean += delta * w
-        self.count.copy_(tot)
+        self._fold(returns, self.return_mean, self.return_var)
 
     def normalize(self, novelty: torch.Tensor) -> torch.Tensor:
         return (novelty.double() / self.return_std).to(torch.float32)
@@ -128,9 +112,3 @@ class IntrinsicReturnNorm(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         next_tensordict.set(self.out_keys[0], self.normalize(next_tensordict.get(self.in_keys[0])))
         return next_tensordict
-
-    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
-        ref = next(iter(reward_spec.values(True, True)), None)
-        shape = ref.shape if ref is not None else (*self.parent.batch_size, 1)
-        reward_spec[self.out_keys[0]] = Unbounded(shape=shape, dtype=torch.float32, device=ref.device if ref is not None else None)
-        return reward_spec

@@ -11,13 +11,9 @@ from torch import nn
 from torch.nn.utils.parametrizations import spectral_norm
 
 from .base import NoveltyEstimator, register_estimator
-from .networks import ConvDecoder, conv_out_dim, conv_trunk, mlp
+from .networks import ConvDecoder, conv_out_dim, conv_trunk, lrelu, mlp
 
 __all__ = ["BiGANNovelty"]
-
-
-def _lrelu() -> nn.Module:
-    return nn.LeakyReLU(0.2)
 
 
 class BiGANNovelty(NoveltyEstimator):
@@ -112,16 +108,16 @@ class BiGANNovelty(NoveltyEstimator):
         shape = self.observation_shape
         if self.is_image:
             feat = conv_out_dim(shape, channels)
-            self.encoder = nn.Sequential(conv_trunk(shape[0], channels, hw=shape[1:], act=_lrelu), nn.Linear(feat, latent_dim))
+            self.encoder = nn.Sequential(conv_trunk(shape[0], channels, hw=shape[1:], act=lrelu), nn.Linear(feat, latent_dim))
             self.generator = ConvDecoder(latent_dim, shape, channels)
-            self.d_x = nn.Sequential(conv_trunk(shape[0], channels, hw=shape[1:], wrap=sn, act=_lrelu), sn(nn.Linear(feat, hidden)), _lrelu())
+            self.d_x = nn.Sequential(conv_trunk(shape[0], channels, hw=shape[1:], wrap=sn, act=lrelu), sn(nn.Linear(feat, hidden)), lrelu())
         else:
             (dim,) = shape
-            self.encoder = mlp([dim, hidden, hidden, latent_dim], act=_lrelu)
+            self.encoder = mlp([dim, hidden, hidden, latent_dim], act=lrelu)
             self.generator = mlp([latent_dim, hidden, hidden, dim])
-            self.d_x = mlp([dim, hidden, hidden], wrap=sn, act=_lrelu, last_act=True)
-        self.d_z = mlp([latent_dim, hidden], wrap=sn, act=_lrelu, last_act=True)
-        self.d_joint = mlp([2 * hidden, hidden], wrap=sn, act=_lrelu, last_act=True)  # f_D
+            self.d_x = mlp([dim, hidden, hidden], wrap=sn, act=lrelu, last_act=True)
+        self.d_z = mlp([latent_dim, hidden], wrap=sn, act=lrelu, last_act=True)
+        self.d_joint = mlp([2 * hidden, hidden], wrap=sn, act=lrelu, last_act=True)  # f_D
         self.d_out = sn(nn.Linear(hidden, 1))
 
     # ----------------------------------------------------------- networks

@@ -11,13 +11,9 @@ from torch import nn
 from torch.nn.utils.parametrizations import spectral_norm
 
 from .base import NoveltyEstimator, register_estimator
-from .networks import ConvDecoder, conv_out_dim, conv_trunk, mlp
+from .networks import ConvDecoder, conv_out_dim, conv_trunk, lrelu, mlp
 
 __all__ = ["GAEXNovelty"]
-
-
-def _lrelu() -> nn.Module:
-    return nn.LeakyReLU(0.2)
 
 
 class GAEXNovelty(NoveltyEstimator):
@@ -68,11 +64,11 @@ class GAEXNovelty(NoveltyEstimator):
         shape = self.observation_shape
         if self.is_image:
             feat = conv_out_dim(shape, channels)
-            self.discriminator = nn.Sequential(conv_trunk(shape[0], channels, hw=shape[1:], wrap=spectral_norm, act=_lrelu), spectral_norm(nn.Linear(feat, hidden)), _lrelu(), spectral_norm(nn.Linear(hidden, 1)))
+            self.discriminator = nn.Sequential(conv_trunk(shape[0], channels, hw=shape[1:], wrap=spectral_norm, act=lrelu), spectral_norm(nn.Linear(feat, hidden)), lrelu(), spectral_norm(nn.Linear(hidden, 1)))
             self.generator = ConvDecoder(latent_dim, shape, channels)
         else:
             (dim,) = shape
-            self.discriminator = mlp([dim, hidden, hidden, 1], wrap=spectral_norm, act=_lrelu)
+            self.discriminator = mlp([dim, hidden, hidden, 1], wrap=spectral_norm, act=lrelu)
             self.generator = mlp([latent_dim, hidden, hidden, dim])
 
     def _logit(self, x: torch.Tensor) -> torch.Tensor:

@@ -15,6 +15,11 @@ def _identity(m: nn.Module) -> nn.Module:
     return m
 
 
+def lrelu() -> nn.Module:
+    """LeakyReLU(0.2), the activation of the encoders and discriminators."""
+    return nn.LeakyReLU(0.2)
+
+
 # (kernel, stride) of the three conv layers: Mnih et al. 2015 / RND for frames of
 # at least 36 x 36 (84 x 84 Atari), a smaller-kernel stack for 16-35 px (CIFAR's 32 x 32).
 _CONV_LARGE = ((8, 4), (4, 2), (3, 1))

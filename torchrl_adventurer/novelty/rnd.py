@@ -9,13 +9,9 @@ from tensordict import TensorDict
 from torch import nn
 
 from .base import NoveltyEstimator, register_estimator
-from .networks import conv_out_dim, conv_trunk, mlp
+from .networks import conv_out_dim, conv_trunk, lrelu, mlp
 
 __all__ = ["RNDNovelty"]
-
-
-def _lrelu() -> nn.Module:
-    return nn.LeakyReLU(0.2)
 
 
 class RNDNovelty(NoveltyEstimator):
@@ -59,15 +55,15 @@ class RNDNovelty(NoveltyEstimator):
         shape = self.observation_shape
         if self.is_image:
             feat = conv_out_dim(shape, channels)
-            self.target = nn.Sequential(conv_trunk(shape[0], channels, hw=shape[1:], act=_lrelu), nn.Linear(feat, latent_dim))
+            self.target = nn.Sequential(conv_trunk(shape[0], channels, hw=shape[1:], act=lrelu), nn.Linear(feat, latent_dim))
             self.predictor = nn.Sequential(
-                conv_trunk(shape[0], channels, hw=shape[1:], act=_lrelu), nn.Linear(feat, hidden), nn.ReLU(),
+                conv_trunk(shape[0], channels, hw=shape[1:], act=lrelu), nn.Linear(feat, hidden), nn.ReLU(),
                 nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, latent_dim),
             )
         else:
             (dim,) = shape
-            self.target = mlp([dim, hidden, hidden, latent_dim], act=_lrelu)
-            self.predictor = mlp([dim, hidden, hidden, hidden, latent_dim], act=_lrelu)
+            self.target = mlp([dim, hidden, hidden, latent_dim], act=lrelu)
+            self.predictor = mlp([dim, hidden, hidden, hidden, latent_dim], act=lrelu)
         for m in self.target.modules():
             if isinstance(m, (nn.Linear, nn.Conv2d)):
                 nn.init.orthogonal_(m.weight, 2**0.5)
