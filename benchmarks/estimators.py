@@ -5,8 +5,9 @@
 
 Inputs: the newest Atari frame (1 x 84 x 84 uint8) and FetchPickAndPlace-sized
 vectors (31 floats), batch 256, default estimator settings. ``score`` runs under
-``torch.inference_mode``; ``train`` is one ``NoveltyTrainer.step``. Ratios are to
-RND measured in the same run. Prints a markdown table.
+``torch.inference_mode``; ``train`` is one ``NoveltyTrainer.step``. Each rate is
+the median of interleaved rounds; ratios are to RND measured in the same run.
+Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import statistics
 import time
 
 import torch
@@ -25,7 +27,6 @@ SHAPES = {"image": (1, 84, 84), "vector": (31,)}
 
 
 def _rate(fn, batch: int, seconds: float) -> float:
-    fn()  # warm-up
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds or n < 2:
         fn()
@@ -33,7 +34,7 @@ def _rate(fn, batch: int, seconds: float) -> float:
     return n * batch / (time.perf_counter() - t0)
 
 
-def measure(name: str, shape: tuple[int, ...], *, batch: int = 256, seconds: float = 3.0) -> dict[str, float]:
+def _setup(name: str, shape: tuple[int, ...], batch: int):
     torch.manual_seed(0)
     est = make_estimator(name, shape)
     obs = torch.randint(0, 256, (batch, *shape), dtype=torch.uint8) if len(shape) == 3 else torch.randn(batch, *shape)
@@ -44,26 +45,43 @@ def measure(name: str, shape: tuple[int, ...], *, batch: int = 256, seconds: flo
         with torch.inference_mode():
             est.score(obs)
 
-    return {"score_per_s": _rate(score, batch, seconds), "train_per_s": _rate(lambda: trainer.step(obs), batch, seconds)}
+    def train():
+        trainer.step(obs)
+
+    score(), train()  # warm-up
+    return {"score_per_s": score, "train_per_s": train}
+
+
+def measure(names: list[str], shape: tuple[int, ...], *, batch: int = 256, seconds: float = 3.0, rounds: int = 5) -> dict[str, dict[str, float]]:
+    """Median over ``rounds`` interleaved rounds (every estimator once per round,
+    ``seconds / rounds`` each), so that a slow spell of the machine hits all
+    estimators alike and the ratios stay meaningful."""
+    fns = {name: _setup(name, shape, batch) for name in names}
+    rates: dict[str, dict[str, list[float]]] = {name: {k: [] for k in f} for name, f in fns.items()}
+    for _ in range(rounds):
+        for name, f in fns.items():
+            for key, fn in f.items():
+                rates[name][key].append(_rate(fn, batch, seconds / rounds))
+    return {name: {k: statistics.median(v) for k, v in r.items()} for name, r in rates.items()}
 
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--json", default=None, help="write results here")
     p.add_argument("--quick", action="store_true", help="0.5 s per measurement")
+    p.add_argument("--rounds", type=int, default=5, help="interleaved rounds; the median is reported")
     p.add_argument("--batch", type=int, default=256)
     args = p.parse_args(argv)
     seconds = 0.5 if args.quick else 3.0
     res: dict = {kind: {} for kind in SHAPES}
     for kind, shape in SHAPES.items():
-        for name in NAMES:
-            res[kind][name] = measure(name, shape, batch=args.batch, seconds=seconds)
+        res[kind] = measure(NAMES, shape, batch=args.batch, seconds=seconds, rounds=args.rounds)
         ref = res[kind]["rnd"]
         for name in NAMES:
             r = res[kind][name]
             r["score_vs_rnd"] = r["score_per_s"] / ref["score_per_s"]
             r["train_vs_rnd"] = r["train_per_s"] / ref["train_per_s"]
-    res["meta"] = {"batch": args.batch, "threads": torch.get_num_threads(), "torch": torch.__version__, "machine": platform.machine(), "quick": args.quick}
+    res["meta"] = {"batch": args.batch, "threads": torch.get_num_threads(), "torch": torch.__version__, "machine": platform.machine(), "quick": args.quick, "rounds": args.rounds, "seconds_per_measurement": seconds}
     lines = ["| input | estimator | score states/s | x RND | train states/s | x RND |", "|---|---|---|---|---|---|"]
     for kind in SHAPES:
         for name in NAMES:

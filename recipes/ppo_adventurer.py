@@ -50,15 +50,14 @@ def main(argv: list[str] | None = None) -> Path:
 
     # env -> models -> novelty transforms
     spec_env = make_env(cfg.env, num_envs=1, seed=cfg.seed)
-    actor, critic = make_models(spec_env.observation_spec, spec_env.action_spec, atari=is_atari(cfg.env))
-    actor, critic = actor.to(cfg.device), critic.to(cfg.device)
+    actor, critic, loss_critic = (m.to(cfg.device) for m in make_models(spec_env.observation_spec, spec_env.action_spec, atari=is_atari(cfg.env)))
     novelty = make_novelty(cfg, spec_env)
     spec_env.close()
     reward_norm = IntrinsicRewardNorm() if cfg.intrinsic_norm == "eq5" else IntrinsicReturnNorm(gamma=cfg.gamma_int)
 
     # losses, advantage, optimisers
     gae = DualGAE(critic, gamma_ext=cfg.gamma_ext, gamma_int=cfg.gamma_int, lmbda=cfg.lmbda, beta=cfg.beta if novelty else 0.0, episodic_intrinsic=cfg.episodic_intrinsic)
-    loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef, critic_coeff=cfg.critic_coef, normalize_advantage=True)
+    loss_fn = ClipPPOLoss(actor, loss_critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef, critic_coeff=cfg.critic_coef, normalize_advantage=True)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.lr, eps=1e-5)
     trainer = NoveltyTrainer(novelty.estimator) if novelty else None
 

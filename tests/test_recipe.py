@@ -74,7 +74,7 @@ def test_multi_collector_recipe_runs(tmp_path):
 def test_multi_collector_workers_use_the_trainers_estimator(tmp_path):
     cfg = parse_overrides([*TINY, "env=montezuma", "collector=multi", "num_workers=2", "total_frames=192", SMALL_NETS])
     env = make_env(cfg.env)
-    actor, _ = make_models(env.observation_spec, env.action_spec, atari=True)
+    actor = make_models(env.observation_spec, env.action_spec, atari=True).actor
     novelty = make_novelty(cfg, env)
     trainer = NoveltyTrainer(novelty.estimator)
     collector = make_collector(cfg, actor, novelty, total_frames=cfg.total_frames)

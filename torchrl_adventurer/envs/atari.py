@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 __all__ = ["ATARI_GAMES", "AtariFrames", "make_atari_gym", "area_resize_matrix"]
 
@@ -62,8 +63,11 @@ class AtariFrames(gym.Wrapper):
             raise ValueError(f"AtariFrames needs obs_type='grayscale' (an H x W screen), got shape {env.observation_space.shape}")
         if max_episode_steps <= 0 or stack <= 0:
             raise ValueError("max_episode_steps and stack must be positive")
-        self._rh = area_resize_matrix(h, size)
-        self._rw = area_resize_matrix(w, size).T.copy()
+        # torch, not numpy, for the resize: numpy's BLAS keeps its own thread pool,
+        # whose spinning threads starve torch's between env steps (the policy ran
+        # 5x slower in a collector); torch's matmul shares torch's pool
+        self._rh = torch.from_numpy(area_resize_matrix(h, size))
+        self._rw = torch.from_numpy(area_resize_matrix(w, size).T.copy())
         self.stack = stack
         self.max_episode_steps = max_episode_steps
         self.ram_cell = tuple(ram_cell) if ram_cell else None
@@ -79,8 +83,8 @@ class AtariFrames(gym.Wrapper):
         return self.env.unwrapped.ale
 
     def _frame(self, screen: np.ndarray) -> np.ndarray:
-        out = self._rh @ screen.astype(np.float32) @ self._rw
-        return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+        out = self._rh @ torch.from_numpy(screen).float() @ self._rw
+        return out.add_(0.5).clamp_(0, 255).to(torch.uint8).numpy()
 
     def _obs(self) -> dict:
         obs = {"pixels": self._frames.copy()}

@@ -97,7 +97,8 @@ class NoveltyEstimator(nn.Module):
     Preprocessing happens in exactly one place, :meth:`preprocess`: it checks
     the trailing shape, the dtype and finiteness, scales ``uint8`` images to
     ``[0, 1]`` (``x / 255``), flattens the batch dimensions and, if the estimator
-    has an input normaliser, applies it.
+    has an input normaliser, applies it. Image estimators end their
+    ``__init__`` with :meth:`use_channels_last`.
 
     Args:
         observation_shape: the shape of one observation, e.g. ``(1, 84, 84)`` or ``(31,)``.
@@ -128,6 +129,13 @@ class NoveltyEstimator(nn.Module):
     @property
     def is_image(self) -> bool:
         return len(self.observation_shape) == 3
+
+    def use_channels_last(self) -> None:
+        """Store conv weights channels-last (NHWC), which oneDNN runs faster on
+        CPU (``benchmarks/estimators.py``); image estimators call it at the end
+        of ``__init__``, before any ``share_memory()``. Inputs may stay NCHW."""
+        if self.is_image:
+            self.to(memory_format=torch.channels_last)
 
     # ------------------------------------------------------------------ input
     def check_obs(self, obs: torch.Tensor) -> None:

@@ -64,7 +64,8 @@ class BiGANNovelty(NoveltyEstimator):
         alpha: weight of L_G in Eq. 4. Default: 0.9 (the paper). ``alpha=1`` is
             the ``bigan_lg`` ablation, ``alpha=0`` is ``bigan_ld``.
         latent_dim: size of z. Default: 64.
-        channels: conv widths of E, G and D (conv variant). Default: (32, 64, 64).
+        channels: conv widths of E, G and D (conv variant). Default: (16, 32, 32),
+            half RND's widths: three such nets score faster than RND's two.
         hidden: MLP width (vector variant) and D's joint width. Default: 256.
         recon_weight: weight of the cycle-consistency term (an element-mean
             L1). Default: 300.
@@ -89,7 +90,7 @@ class BiGANNovelty(NoveltyEstimator):
         *,
         alpha: float = 0.9,
         latent_dim: int = 64,
-        channels: Sequence[int] = (32, 64, 64),
+        channels: Sequence[int] = (16, 32, 32),
         hidden: int = 256,
         recon_weight: float = 300.0,
         normalize_obs: bool = True,
@@ -119,6 +120,7 @@ class BiGANNovelty(NoveltyEstimator):
         self.d_z = mlp([latent_dim, hidden], wrap=sn, act=lrelu, last_act=True)
         self.d_joint = mlp([2 * hidden, hidden], wrap=sn, act=lrelu, last_act=True)  # f_D
         self.d_out = sn(nn.Linear(hidden, 1))
+        self.use_channels_last()
 
     # ----------------------------------------------------------- networks
     def features(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
@@ -133,8 +135,9 @@ class BiGANNovelty(NoveltyEstimator):
         z = self.encoder(x)
         rec = self.generator(z)
         l_g = (x - rec).abs().flatten(1).mean(1)
-        f_real = self.features(x, z)
-        f_rec = self.features(rec, z)
+        # f_D(s, z) and f_D(G(z), z) in one pass of D's image branch
+        h_z = self.d_z(z)
+        f_real, f_rec = self.d_joint(torch.cat([self.d_x(torch.cat([x, rec])), torch.cat([h_z, h_z])], dim=-1)).chunk(2)
         l_d = (f_real - f_rec).abs().mean(1)
         return l_g, l_d
 

@@ -70,6 +70,7 @@ class GAEXNovelty(NoveltyEstimator):
             (dim,) = shape
             self.discriminator = mlp([dim, hidden, hidden, 1], wrap=spectral_norm, act=lrelu)
             self.generator = mlp([latent_dim, hidden, hidden, dim])
+        self.use_channels_last()
 
     def _logit(self, x: torch.Tensor) -> torch.Tensor:
         return self.discriminator(x).squeeze(-1)

@@ -1,5 +1,6 @@
 """Small network blocks shared by the estimators: a conv trunk for ``C x H x W``
-frames (Nature-DQN shaped, sized from the input), its transposed mirror, and MLPs."""
+frames (Nature-DQN shaped, sized from the input), a sub-pixel decoder mirroring
+it, and MLPs."""
 
 from __future__ import annotations
 
@@ -53,34 +54,47 @@ def conv_trunk(in_ch: int, channels: Sequence[int], *, wrap: Wrap = _identity, a
     return nn.Sequential(*layers)
 
 
+def _upscale_factors(total: int) -> tuple[int, int]:
+    """Split an upscale factor into two sub-pixel steps, the smaller first (12 -> 3, 4)."""
+    r1 = max(r for r in range(1, int(total**0.5) + 1) if total % r == 0)
+    return r1, total // r1
+
+
 class ConvDecoder(nn.Module):
-    """Maps a latent vector to a ``C x H x W`` image: the transpose of :func:`conv_trunk`."""
+    """Maps a latent vector to a ``C x H x W`` image, mirroring :func:`conv_trunk`.
+
+    A linear layer to the trunk's last feature map (``channels[-1] x 7 x 7`` for
+    84 x 84), then two sub-pixel upsampling steps (a 3 x 3 conv to ``c * r**2``
+    channels and ``PixelShuffle(r)``, Shi et al. 2016; ``c`` is ``channels[0]``,
+    then the image's channels), cropped to ``H x W``.
+    On CPU this runs about 3x faster than a ``ConvTranspose2d`` mirror of the
+    trunk (``benchmarks/estimators.py``), with no checkerboard artefacts.
+    """
 
     def __init__(self, latent_dim: int, out_shape: Sequence[int], channels: Sequence[int], *, hidden: int = 0):
         super().__init__()
         c_out, h, w = out_shape
-        sizes = conv_shapes((h, w))
-        self._start = (channels[-1], *sizes[-1])
-        n_start = channels[-1] * sizes[-1][0] * sizes[-1][1]
+        h0, w0 = conv_shapes((h, w))[-1]
+        total = max(-(-h // h0), -(-w // w0))  # ceil: the grid covers H x W, the excess is cropped
+        r1, r2 = _upscale_factors(total)
+        self._start = (channels[-1], h0, w0)
+        self._out = (h, w)
         fc: list[nn.Module] = []
         if hidden:
             fc += [nn.Linear(latent_dim, hidden), nn.ReLU()]
             latent_dim = hidden
-        fc += [nn.Linear(latent_dim, n_start), nn.ReLU()]
+        fc += [nn.Linear(latent_dim, channels[-1] * h0 * w0), nn.ReLU()]
         self.fc = nn.Sequential(*fc)
-        ups: list[nn.Module] = []
-        chans = list(channels[::-1]) + [c_out]
-        conv = conv_layers((h, w))
-        for i, (k, s) in enumerate(reversed(conv)):
-            src, dst = sizes[-1 - i], sizes[-2 - i]
-            pad = (dst[0] - ((src[0] - 1) * s + k), dst[1] - ((src[1] - 1) * s + k))
-            ups.append(nn.ConvTranspose2d(chans[i], chans[i + 1], k, s, output_padding=pad))
-            if i < len(conv) - 1:
-                ups.append(nn.ReLU())
-        self.deconv = nn.Sequential(*ups)
+        mid = channels[0]  # the first sub-pixel step's width sets most of the cost
+        self.upsample = nn.Sequential(
+            nn.Conv2d(channels[-1], mid * r1 * r1, 3, padding=1), nn.PixelShuffle(r1), nn.ReLU(),
+            nn.Conv2d(mid, c_out * r2 * r2, 3, padding=1), nn.PixelShuffle(r2),
+        )
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        return self.deconv(self.fc(z).view(-1, *self._start))
+        out = self.upsample(self.fc(z).view(-1, *self._start))
+        h, w = self._out
+        return out[..., :h, :w]
 
 
 def mlp(sizes: Sequence[int], *, wrap: Wrap = _identity, act: Callable[[], nn.Module] = nn.ReLU, last_act: bool = False) -> nn.Sequential:

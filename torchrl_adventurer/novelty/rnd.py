@@ -69,6 +69,7 @@ class RNDNovelty(NoveltyEstimator):
                 nn.init.orthogonal_(m.weight, 2**0.5)
                 nn.init.zeros_(m.bias)
         self.target.requires_grad_(False)
+        self.use_channels_last()
 
     def _error(self, x: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():

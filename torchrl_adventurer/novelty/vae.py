@@ -73,6 +73,7 @@ class VAENovelty(NoveltyEstimator):
             (dim,) = shape
             self.encoder = mlp([dim, hidden, hidden, 2 * latent_dim])
             self.decoder = mlp([latent_dim, hidden, hidden, dim])
+        self.use_channels_last()
 
     def _posterior(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mu, logvar = self.encoder(x).chunk(2, dim=-1)

@@ -1,0 +1,53 @@
+"""make_models: the PPO loss runs the shared Atari trunk once per minibatch."""
+
+import torch
+from torchrl.objectives import ClipPPOLoss
+
+from torchrl_adventurer.envs.factory import make_env
+from torchrl_adventurer.models import make_models
+from torchrl_adventurer.objectives import DualGAE
+
+
+def _losses_and_grads(loss_fn, td, params, keys=("loss_objective", "loss_critic", "loss_entropy")):
+    for p in params:
+        p.grad = None
+    out = loss_fn(td.clone())
+    sum(out[k] for k in keys).backward()
+    return out, [None if p.grad is None else p.grad.clone() for p in params]
+
+
+def test_shared_trunk_loss_equals_the_two_pass_loss():
+    env = make_env("montezuma", num_envs=2, seed=0)
+    actor, critic, loss_critic = make_models(env.observation_spec, env.action_spec, atari=True)
+    with torch.no_grad():
+        td = env.rollout(8, actor)
+    env.close()
+    td["next", "intrinsic_reward"] = torch.rand_like(td["next", "reward"])
+    DualGAE(critic, beta=0.3)(td)
+    # the trunk's features must come from the loss's own actor pass, not from the batch
+    td = td.reshape(-1).exclude("hidden", ("next", "hidden"))
+    params = list(actor.parameters()) + list(loss_critic.parameters())
+    trunk = list(actor.module[0].parameters())
+
+    calls = []
+    actor.module[0].register_forward_hook(lambda *_: calls.append(1))
+    out_two, g_two = _losses_and_grads(ClipPPOLoss(actor, critic, normalize_advantage=False), td, params)
+    assert len(calls) == 2
+    out_one, g_one = _losses_and_grads(ClipPPOLoss(actor, loss_critic, normalize_advantage=False), td, params)
+    assert len(calls) == 3  # one trunk pass for actor and critic
+    for key in ("loss_objective", "loss_critic", "loss_entropy"):
+        torch.testing.assert_close(out_one[key], out_two[key])
+    for a, b in zip(g_one, g_two):
+        torch.testing.assert_close(a, b)
+
+    # the critic loss alone reaches the trunk through the actor's features
+    _, g_critic = _losses_and_grads(ClipPPOLoss(actor, loss_critic, normalize_advantage=False), td, trunk, keys=("loss_critic",))
+    assert all(g is not None and g.abs().sum() > 0 for g in g_critic)
+
+
+def test_robotics_models_have_separate_critic():
+    env = make_env("fetch_pick_and_place", seed=0)
+    models = make_models(env.observation_spec, env.action_spec, atari=False)
+    env.close()
+    assert models.loss_critic is models.critic
+    assert not set(map(id, models.actor.parameters())) & set(map(id, models.critic.parameters()))
