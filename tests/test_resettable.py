@@ -105,3 +105,39 @@ def test_from_epoch_one_resets_start_from_memory_states():
         td = env.reset()
         assert td["reset_from_memory"].all()
         assert any(torch.equal(td["observation"], o) for o in kept_obs)
+
+
+def test_serial_env_scores_in_one_batch_and_restores_only_the_envs_being_reset():
+    from torchrl_adventurer.envs.factory import make_env
+
+    env = make_env("fetch_pick_and_place", num_envs=2, seed=0)
+    est = make_estimator("bigan", tuple(env.observation_spec["observation"].shape[-1:]), hidden=16, latent_dim=4)
+    calls = []
+    est.register_forward_pre_hook(lambda *_: calls.append(1))
+    mem = NoveltyMemory(4, epoch_length=2 * 30, seed=0)
+    env.append_transform(Compose(NoveltyTransform(est), ResetToNovelState(mem)))
+    check_env_specs(env)
+    mem.rotate()
+    mem._previous = []  # start clean: first epoch
+    calls.clear()
+    first = env.rollout(30, break_when_any_done=False)
+    assert len(calls) <= 31  # one scoring call per step for both envs (plus the reset)
+    assert not first["next", "reset_from_memory"].any() and mem.previous_size == 4
+    kept = [restore(make_single_env("fetch_pick_and_place"), s)["observation"] for _, s in mem.previous_items()]
+
+    td = env.reset()
+    assert td["reset_from_memory"].all()
+    for i in range(2):
+        assert any(torch.equal(td["observation"][i], o) for o in kept)
+    # a partial reset restores env 1 only; env 0 keeps its state and flag
+    td = env.rand_step(td)
+    state0 = td["next", "observation"][0].clone()
+    partial = td["next"].clone()
+    partial["_reset"] = torch.tensor([[False], [True]])
+    mem._previous = mem._previous[:1]  # the only state env 1 can get
+    out = env.reset(partial)
+    torch.testing.assert_close(out["observation"][0], state0)
+    torch.testing.assert_close(out["observation"][1], kept[0])
+    torch.testing.assert_close(out["novelty"][1, 0], torch.tensor(mem.previous_items()[0][0]))
+    assert out["reset_from_memory"].all()
+    env.close()

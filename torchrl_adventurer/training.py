@@ -7,7 +7,7 @@ import functools
 import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import Compose, EnvBase, TransformedEnv
+from torchrl.envs import Compose, EnvBase
 
 from .config import PPOConfig
 from .envs.factory import is_atari, make_env, novelty_key
@@ -44,25 +44,21 @@ def _copy(novelty: NoveltyTransform) -> NoveltyTransform:
     return NoveltyTransform(novelty.estimator, in_keys=novelty.in_keys, last_frames=novelty.last_frames)
 
 
-def _resettable(env: EnvBase, novelty: NoveltyTransform, memory: NoveltyMemory) -> EnvBase:
-    return TransformedEnv(env, Compose(_copy(novelty), ResetToNovelState(memory)))
-
-
 def make_worker_env(cfg: PPOConfig, worker: int, num_envs: int, novelty: NoveltyTransform | None) -> EnvBase:
-    """A worker's envs; with ``novelty`` the estimator scores inside the worker.
+    """A worker's envs; with ``novelty`` the estimator scores inside the worker
+    (one batch over the worker's envs per step).
 
-    With ``cfg.resettable`` each single env scores novelty and carries a
-    ``ResetToNovelState`` sharing the worker's :class:`NoveltyMemory`, whose
-    epoch is the worker's share of one collector batch."""
+    With ``cfg.resettable`` a ``ResetToNovelState`` follows the novelty, with a
+    :class:`NoveltyMemory` whose epoch is the worker's share of one collector batch."""
     kwargs = dict(num_envs=num_envs, seed=cfg.seed + 1000 * worker, sticky_prob=cfg.sticky_prob, max_episode_steps=cfg.max_episode_steps or None)
+    env = make_env(cfg.env, **kwargs)
     if cfg.resettable:
         if novelty is None:
             raise ValueError("resettable=true needs a novelty estimator")
         memory = NoveltyMemory(cfg.memory_size, weighting=cfg.memory_weighting, epoch_length=num_envs * cfg.rollout_steps, seed=cfg.seed + worker)
-        return make_env(cfg.env, wrap_single=functools.partial(_resettable, novelty=novelty, memory=memory), **kwargs)
-    env = make_env(cfg.env, **kwargs)
-    if novelty is not None:
-        env = TransformedEnv(env, _copy(novelty))
+        env.append_transform(Compose(_copy(novelty), ResetToNovelState(memory)))
+    elif novelty is not None:
+        env.append_transform(_copy(novelty))
     return env
 
 

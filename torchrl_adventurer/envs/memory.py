@@ -10,7 +10,7 @@ from typing import Any, Literal
 import torch
 from tensordict import TensorDictBase
 from torchrl.data.tensor_specs import Binary, Composite, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, SerialEnv
 from torchrl.envs.transforms import Transform
 
 from .snapshot import restore, snapshot, snapshot_wrapper
@@ -135,17 +135,19 @@ class NoveltyMemory:
 class ResetToNovelState(Transform):
     """Start episodes from novel states of the previous epoch (the resettable premise).
 
-    Goes on a single (unbatched) env built by
-    :func:`~torchrl_adventurer.envs.factory.make_single_env`, after a
-    :class:`~torchrl_adventurer.envs.NoveltyTransform`; several such envs (the
-    sub-envs of a ``SerialEnv``, in a collector worker) may share one memory.
+    Goes after a :class:`~torchrl_adventurer.envs.NoveltyTransform`, on a single
+    env built by :func:`~torchrl_adventurer.envs.factory.make_single_env` or on
+    a ``SerialEnv`` of such envs (the layout of
+    :func:`~torchrl_adventurer.envs.factory.make_env`), so that the novelty of
+    all sub-envs is scored in one batch; all sub-envs share the memory.
 
-    * ``_step``: offers the new state with its novelty to the memory, and takes
-      the snapshot only when it enters; counts a step for the memory's epoch.
-    * ``_reset``: once the previous epoch's memory is non-empty, restores a
-      sampled state (with probability ``probability``) instead of the env's
-      initial state, and writes that state's stored novelty; in the first epoch
-      it is a plain reset.
+    * ``_step``: offers each sub-env's new state with its novelty to the
+      memory, snapshotting only the states that enter; counts the steps of the
+      memory's epoch.
+    * ``_reset``: for each sub-env being reset, once the previous epoch's memory
+      is non-empty, restores a sampled state (with probability ``probability``)
+      instead of the env's initial state, and writes that state's stored
+      novelty; in the first epoch it is a plain reset.
 
     Writes ``reset_from_memory`` (bool, whether the running episode started
     from memory) and ``memory_novelty`` (min / mean / max novelty of the
@@ -167,49 +169,79 @@ class ResetToNovelState(Transform):
             raise ValueError(f"probability must lie in [0, 1], got {probability}")
         self.memory = memory
         self.probability = probability
-        self._from_memory = False
+        self._from_memory: torch.Tensor | None = None
         self._rng = random.Random(memory._rng.random())
 
+    def _sub_envs(self, env=None) -> list[EnvBase]:
+        """The single envs under the parent: the base env itself, or a SerialEnv's sub-envs."""
+        base = getattr(env if env is not None else self.parent, "base_env", env)
+        if base.batch_size == torch.Size([]):
+            return [base]
+        if isinstance(base, SerialEnv) and len(base.batch_size) == 1:
+            if base.is_closed:
+                base.start()
+            return list(base._envs)
+        raise ValueError(
+            f"ResetToNovelState goes on a single env or on a SerialEnv of single envs (it restores each sub-env "
+            f"in this process), got a {type(base).__name__} with batch size {tuple(base.batch_size)}"
+        )
+
     def _validate(self, env) -> None:
-        base = getattr(env, "base_env", env)
-        if getattr(base, "batch_size", torch.Size([])) != torch.Size([]):
-            raise ValueError("ResetToNovelState goes on a single (unbatched) env: put it inside each sub-env of a SerialEnv")
-        snapshot_wrapper(base)  # raises SnapshotError when the env is built, not mid-run
+        for sub in self._sub_envs(env):
+            snapshot_wrapper(sub)  # raises SnapshotError when the env is built, not mid-run
 
     def set_container(self, container) -> None:
         super().set_container(container)
         if isinstance(container, EnvBase):  # inside a Compose, the specs check below does it
             self._validate(container)
 
-    def _base(self):
-        env = self.parent
-        return env.base_env
+    def _flag_buffer(self, shape: torch.Size) -> torch.Tensor:
+        if self._from_memory is None or self._from_memory.shape != (*shape, 1):
+            self._from_memory = torch.zeros(*shape, 1, dtype=torch.bool)
+        return self._from_memory
 
     def _flags(self, td: TensorDictBase) -> None:
-        td.set("reset_from_memory", torch.tensor([self._from_memory]))
-        td.set("memory_novelty", torch.tensor(self.memory.stats(), dtype=torch.float32))
+        shape = td.batch_size
+        td.set("reset_from_memory", self._flag_buffer(shape).clone())
+        td.set("memory_novelty", torch.tensor(self.memory.stats(), dtype=torch.float32).expand(*shape, 3).clone())
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        b = float(next_tensordict.get(self.in_keys[0]).reshape(-1)[0])
-        if self.memory.would_enter(b):
-            self.memory.add(b, snapshot(self._base()))
-        self.memory.tick()
+        novelty = next_tensordict.get(self.in_keys[0]).reshape(-1).tolist()
+        for env, b in zip(self._sub_envs(), novelty):
+            if self.memory.would_enter(b):
+                self.memory.add(b, snapshot(env))
+        self.memory.tick(len(novelty))
         self._flags(next_tensordict)
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        self._from_memory = False
-        if self.memory.previous_size and self._rng.random() < self.probability:
-            state, b = self.memory.sample()
-            tensordict_reset.update(restore(self._base(), state))
-            tensordict_reset.set(self.in_keys[0], torch.full_like(tensordict_reset.get(self.in_keys[0]), b))
-            self._from_memory = True
+        shape = tensordict_reset.batch_size  # () for a single env, (N,) for a SerialEnv
+        envs = self._sub_envs()
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        mask = [True] * len(envs) if mask is None else mask.reshape(-1).tolist()
+        flags = self._flag_buffer(shape).view(-1)
+        novelty = tensordict_reset.get(self.in_keys[0]).view(len(envs), -1)
+        for i, (env, resetting) in enumerate(zip(envs, mask)):
+            if not resetting:
+                continue
+            flags[i] = False
+            if self.memory.previous_size and self._rng.random() < self.probability:
+                state, b = self.memory.sample()
+                obs = restore(env, state)
+                if shape == torch.Size([]):
+                    tensordict_reset.update(obs)
+                else:
+                    for key, value in obs.items():
+                        tensordict_reset.get(key)[i] = value
+                novelty[i] = b
+                flags[i] = True
         self._flags(tensordict_reset)
         return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         if self.parent is not None:
             self._validate(self.parent)
-        observation_spec["reset_from_memory"] = Binary(n=1, shape=(1,), dtype=torch.bool)
-        observation_spec["memory_novelty"] = Unbounded(shape=(3,), dtype=torch.float32)
+        shape = observation_spec.shape
+        observation_spec["reset_from_memory"] = Binary(n=1, shape=(*shape, 1), dtype=torch.bool)
+        observation_spec["memory_novelty"] = Unbounded(shape=(*shape, 3), dtype=torch.float32)
         return observation_spec
