@@ -35,6 +35,24 @@ def _env_only(num_envs: int, batches: int, steps: int) -> dict:
     return {"sps": frames / (time.perf_counter() - t0)}
 
 
+def _env_only_ale_vector(num_envs: int, batches: int, steps: int) -> dict:
+    """The reference bound: ale-py's C++ ``AtariVectorEnv`` (no RAM cells, no
+    state clone, so the recipe does not use it) through TorchRL's ``GymWrapper``."""
+    from ale_py.vector_env import AtariVectorEnv
+    from torchrl.collectors import Collector
+    from torchrl.envs import GymWrapper
+
+    env = GymWrapper(AtariVectorEnv("montezuma_revenge", num_envs, autoreset_mode="SameStep", repeat_action_probability=0.25), categorical_action_encoding=True)
+    collector = Collector(env, None, frames_per_batch=num_envs * steps, total_frames=num_envs * steps * (batches + 1))
+    it = iter(collector)
+    next(it)
+    t0, frames = time.perf_counter(), 0
+    for batch in it:
+        frames += batch.numel()
+    collector.shutdown()
+    return {"sps": frames / (time.perf_counter() - t0)}
+
+
 def _recipe(novelty: str, num_envs: int, batches: int, steps: int) -> dict:
     sys.path.insert(0, str(ROOT / "recipes"))
     import ppo_adventurer
@@ -50,7 +68,7 @@ def _child(spec: dict) -> None:
     import torch
 
     torch.manual_seed(0)
-    fn = _env_only if spec["kind"] == "env_only" else _recipe
+    fn = {"env_only": _env_only, "env_only_ale_vector": _env_only_ale_vector, "recipe": _recipe}[spec["kind"]]
     args = {k: v for k, v in spec.items() if k != "kind"}
     res = fn(**args)
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -78,18 +96,24 @@ def main(argv: list[str] | None = None) -> dict:
     envs = 4 if args.quick else 16
     res: dict = {"settings": {"rollout_steps": steps, "batches": batches, "num_envs": envs, "ppo": "4 epochs x 4 minibatches"}}
     res["env_only"] = run({"kind": "env_only", "num_envs": envs, "batches": batches, "steps": steps})
+    res["env_only_ale_vector"] = run({"kind": "env_only_ale_vector", "num_envs": envs, "batches": batches, "steps": steps})
     res["methods"] = {name: run({"kind": "recipe", "novelty": nov, "num_envs": envs, "batches": batches, "steps": steps}) for name, nov in (("ppo", "none"), ("ppo_rnd", "rnd"), ("ppo_adventurer", "bigan"))}
     for r in res["methods"].values():
         r["fraction_of_env_only"] = r["sps"] / res["env_only"]["sps"]
+        r["fraction_of_ale_vector_env_only"] = r["sps"] / res["env_only_ale_vector"]["sps"]
     res["methods"]["ppo_adventurer"]["vs_ppo_rnd"] = res["methods"]["ppo_adventurer"]["sps"] / res["methods"]["ppo_rnd"]["sps"]
     scale = [1, 2] if args.quick else [1, 2, 4, 8, 16]
     res["scaling"] = {
         "env_only": {n: run({"kind": "env_only", "num_envs": n, "batches": batches, "steps": steps})["sps"] for n in scale},
         "ppo_adventurer": {n: run({"kind": "recipe", "novelty": "bigan", "num_envs": n, "batches": batches, "steps": steps})["sps"] for n in scale},
     }
-    lines = ["| method | SPS | fraction of env-only | peak RSS MB |", "|---|---|---|---|", f"| env only (random policy) | {res['env_only']['sps']:.0f} | 1.00 | {res['env_only']['peak_rss_mb']:.0f} |"]
+    ale = res["env_only_ale_vector"]
+    lines = ["| method | SPS | fraction of env-only | fraction of AtariVectorEnv env-only | peak RSS MB |", "|---|---|---|---|---|",
+             f"| env only (random policy, our SerialEnv) | {res['env_only']['sps']:.0f} | 1.00 | {res['env_only']['sps'] / ale['sps']:.2f} | {res['env_only']['peak_rss_mb']:.0f} |",
+             f"| env only (random policy, ale-py AtariVectorEnv) | {ale['sps']:.0f} | | 1.00 | {ale['peak_rss_mb']:.0f} |"]
     for name, r in res["methods"].items():
-        lines.append(f"| {name} | {r['sps']:.0f} | {r['fraction_of_env_only']:.2f} | {r['peak_rss_mb']:.0f} |")
+        lines.append(f"| {name} | {r['sps']:.0f} | {r['fraction_of_env_only']:.2f} | {r['fraction_of_ale_vector_env_only']:.2f} | {r['peak_rss_mb']:.0f} |")
+    lines.append(f"\nPPO + Adventurer / PPO + RND: {res['methods']['ppo_adventurer']['vs_ppo_rnd']:.2f}")
     lines += ["", "| num_envs | " + " | ".join(map(str, scale)) + " |", "|---|" + "---|" * len(scale)]
     for name, row in res["scaling"].items():
         lines.append(f"| {name} | " + " | ".join(f"{row[n]:.0f}" for n in scale) + " |")

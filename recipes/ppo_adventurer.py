@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> Path:
     reward_norm = IntrinsicRewardNorm() if cfg.intrinsic_norm == "eq5" else IntrinsicReturnNorm(gamma=cfg.gamma_int)
 
     # losses, advantage, optimisers
-    gae = DualGAE(critic, gamma_ext=cfg.gamma_ext, gamma_int=cfg.gamma_int, lmbda=cfg.lmbda, beta=cfg.beta if novelty else 0.0, episodic_intrinsic=cfg.episodic_intrinsic)
+    gae = DualGAE(critic, gamma_ext=cfg.gamma_ext, gamma_int=cfg.gamma_int, lmbda=cfg.lmbda, beta=cfg.beta if novelty else 0.0, episodic_intrinsic=cfg.episodic_intrinsic, shifted=True)
     loss_fn = ClipPPOLoss(actor, loss_critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef, critic_coeff=cfg.critic_coef, normalize_advantage=True)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.lr, eps=1e-5)
     trainer = NoveltyTrainer(novelty.estimator) if novelty else None

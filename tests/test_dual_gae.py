@@ -78,3 +78,27 @@ def test_keyed_module_runs_value_network_and_feeds_clip_ppo_loss():
     assert torch.isfinite(out["loss_critic"]) and out["loss_critic"] > 0
     out["loss_critic"].backward()
     assert critic.module.net.weight.grad.abs()[1].sum() > 0  # the intrinsic head is trained too
+
+
+def test_shifted_next_values_equal_the_full_pass_on_a_collector_batch():
+    from torchrl.collectors import Collector
+    from torchrl.envs import GymEnv, SerialEnv, StepCounter, TransformedEnv
+
+    from torchrl_adventurer.modules import make_dual_critic
+
+    env = TransformedEnv(SerialEnv(2, lambda: GymEnv("Pendulum-v1")), StepCounter(max_steps=7))  # truncations inside the batch
+    collector = Collector(env, None, frames_per_batch=2 * 20, total_frames=2 * 20)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch["next", "truncated"].any()
+    batch["next", "intrinsic_reward"] = torch.rand_like(batch["next", "reward"])
+    critic = make_dual_critic(torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 2)), ["observation"])
+    calls = []
+    critic.register_forward_hook(lambda module, args, out: calls.append(out.numel()))
+    full = DualGAE(critic)(batch.clone())
+    n_full = sum(calls)
+    calls.clear()
+    shifted = DualGAE(critic, shifted=True)(batch.clone())
+    assert sum(calls) < 0.7 * n_full  # the "next" pass ran only where needed
+    for key in ("advantage", "value_target", ("next", "state_value_ext"), ("next", "state_value_int")):
+        torch.testing.assert_close(shifted[key], full[key])

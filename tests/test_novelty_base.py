@@ -106,3 +106,22 @@ def test_trainer_steps_groups_in_order_and_only_their_params():
     trainer.step(torch.randn(32, 8))
     assert any(not torch.equal(a, b) for a, b in zip(enc_before, est.encoder.parameters()))
     assert isinstance(est, NoveltyEstimator)
+
+
+@pytest.mark.parametrize("shape", [(1, 84, 84), (3, 32, 32), (4, 36, 36), (2, 50, 40), (1, 18, 18)])
+def test_decoder_mirrors_the_trunk_at_any_size(shape):
+    from torchrl_adventurer.novelty.networks import ConvDecoder, conv_trunk, lrelu
+
+    x = torch.randn(3, *shape)
+    z = torch.nn.Sequential(conv_trunk(shape[0], (8, 8, 8), hw=shape[1:], act=lrelu), torch.nn.LazyLinear(5))(x)
+    dec = ConvDecoder(5, shape, (8, 8, 8))
+    out = dec(z)
+    assert out.shape == x.shape
+    # every output pixel depends on the latent (the crop keeps no dead border)
+    with torch.no_grad():
+        assert ((dec(z) - dec(z + 1.0)).abs() > 0).all()
+
+
+def test_images_below_the_trunks_minimum_raise():
+    with pytest.raises(ValueError, match="too small"):
+        make_estimator("bigan", (1, 17, 17))

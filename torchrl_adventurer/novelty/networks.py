@@ -22,7 +22,7 @@ def lrelu() -> nn.Module:
 
 
 # (kernel, stride) of the three conv layers: Mnih et al. 2015 / RND for frames of
-# at least 36 x 36 (84 x 84 Atari), a smaller-kernel stack for 16-35 px (CIFAR's 32 x 32).
+# at least 36 x 36 (84 x 84 Atari), a smaller-kernel stack for 18-35 px (CIFAR's 32 x 32).
 _CONV_LARGE = ((8, 4), (4, 2), (3, 1))
 _CONV_SMALL = ((4, 2), (4, 2), (3, 1))
 
@@ -30,9 +30,9 @@ _CONV_SMALL = ((4, 2), (4, 2), (3, 1))
 def conv_layers(hw: Sequence[int]) -> tuple[tuple[int, int], ...]:
     if min(hw) >= 36:
         return _CONV_LARGE
-    if min(hw) >= 16:
+    if min(hw) >= 18:
         return _CONV_SMALL
-    raise ValueError(f"images of size {tuple(hw)} are too small for the conv trunk (need at least 16 x 16)")
+    raise ValueError(f"images of size {tuple(hw)} are too small for the conv trunk (need at least 18 x 18)")
 
 
 def conv_shapes(hw: Sequence[int]) -> list[tuple[int, int]]:

@@ -84,6 +84,13 @@ class DualGAE(TensorDictModuleBase):
         lmbda: GAE lambda. Default: 0.95.
         beta: weight of the intrinsic advantage. Default: 0.3 (the paper).
         episodic_intrinsic: stop the intrinsic stream at episode ends. Default: False.
+        shifted: take V(next state) of step t from V(state) of step t + 1 while the
+            episode goes on, and run ``value_network`` on ``"next"`` only at the
+            last step and where an episode ended (about half the value-network
+            work). Right for batches a TorchRL collector lays out (the
+            ``"next"`` state of a step that did not end an episode is the state
+            of the following step); checked against ``shifted=False`` in the
+            tests. Default: False.
         reward_key, intrinsic_reward_key, done_key, terminated_key,
         value_ext_key, value_int_key: the keys read (defaults: ``reward``,
             ``intrinsic_reward``, ``done``, ``terminated``, ``state_value_ext``,
@@ -111,6 +118,7 @@ class DualGAE(TensorDictModuleBase):
         lmbda: float = 0.95,
         beta: float = 0.3,
         episodic_intrinsic: bool = False,
+        shifted: bool = False,
         reward_key: NestedKey = "reward",
         intrinsic_reward_key: NestedKey = "intrinsic_reward",
         done_key: NestedKey = "done",
@@ -127,11 +135,23 @@ class DualGAE(TensorDictModuleBase):
         self.value_network = value_network
         self.gamma_ext, self.gamma_int, self.lmbda, self.beta = gamma_ext, gamma_int, lmbda, beta
         self.episodic_intrinsic = episodic_intrinsic
+        self.shifted = shifted
         self.reward_key, self.intrinsic_reward_key = reward_key, intrinsic_reward_key
         self.done_key, self.terminated_key = done_key, terminated_key
         self.value_ext_key, self.value_int_key = value_ext_key, value_int_key
         self.in_keys = [value_ext_key, value_int_key] + [("next", k) for k in (reward_key, intrinsic_reward_key, done_key, terminated_key)]
         self.out_keys = ["advantage", "advantage_ext", "advantage_int", "value_target_ext", "value_target_int", "value_target"]
+
+    def _next_values_shifted(self, tensordict: TensorDictBase) -> None:
+        nxt = tensordict.get("next")
+        time_dim = tensordict.ndim - 1
+        ended = nxt.get(self.done_key).reshape(tensordict.shape).clone()
+        ended.select(time_dim, -1).fill_(True)  # the last step has no following step
+        fresh = self.value_network(nxt.select(*self.value_network.in_keys)[ended])
+        for key in (self.value_ext_key, self.value_int_key):
+            v = tensordict.get(key).roll(-1, dims=time_dim)
+            v[ended] = fresh.get(key)
+            nxt.set(key, v)
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -139,7 +159,10 @@ class DualGAE(TensorDictModuleBase):
             raise ValueError("DualGAE needs a batch with a time dimension (the last batch dim)")
         if self.value_network is not None:
             self.value_network(tensordict)
-            self.value_network(tensordict.get("next"))
+            if self.shifted:
+                self._next_values_shifted(tensordict)
+            else:
+                self.value_network(tensordict.get("next"))
         nxt = tensordict.get("next")
         missing = [k for k in (self.value_ext_key, self.value_int_key) if k not in tensordict.keys(True) or k not in nxt.keys(True)]
         missing += [("next", k) for k in (self.reward_key, self.intrinsic_reward_key, self.done_key, self.terminated_key) if k not in nxt.keys(True)]
