@@ -141,3 +141,27 @@ def test_serial_env_scores_in_one_batch_and_restores_only_the_envs_being_reset()
     torch.testing.assert_close(out["novelty"][1, 0], torch.tensor(mem.previous_items()[0][0]))
     assert out["reset_from_memory"].all()
     env.close()
+
+
+@pytest.mark.parametrize("name", ["fetch_pick_and_place", "montezuma"])
+def test_restore_as_new_episode_restarts_the_step_cap(name):
+    from torchrl_adventurer.envs.atari import make_atari_gym
+    from torchrl_adventurer.envs.robotics import make_robotics_gym
+
+    env = make_robotics_gym(name, seed=0) if name != "montezuma" else make_atari_gym(name, max_episode_steps=50, seed=0)
+    env.reset(seed=0)
+    for _ in range(45):
+        env.step(env.action_space.sample())
+    state = snapshot(env)
+
+    def steps_to_truncation():
+        for n in range(1, 200):
+            *_, terminated, truncated, _ = env.step(env.action_space.sample())
+            assert not terminated
+            if truncated:
+                return n
+
+    restore(env, state)
+    assert steps_to_truncation() == 5  # exact replay: the stored count
+    restore(env, state, new_episode=True)
+    assert steps_to_truncation() == 50  # a full episode from the restored state

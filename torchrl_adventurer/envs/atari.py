@@ -121,17 +121,19 @@ class AtariFrames(gym.Wrapper):
             "lives": self.ale.lives(),
         }
 
-    def restore(self, state: dict) -> dict:
+    def restore(self, state: dict, *, new_episode: bool = False) -> dict:
         """Restore a :meth:`snapshot`; returns the observation of that state.
 
         The ALE screen is stale right after ``restoreState``, so the frame
         stack stored with the snapshot is what the agent sees.
+        ``new_episode=True`` starts the episode step count at 0 (a full episode
+        cap from there) instead of the stored count.
         """
         if state.get("env_id") != self._env_id():
             raise ValueError(f"snapshot of {state.get('env_id')!r} cannot be restored into {self._env_id()!r}")
         self.ale.restoreState(state["ale_state"])
         self._frames[:] = state["frames"]
-        self._t = int(state["t"])
+        self._t = 0 if new_episode else int(state["t"])
         unwrapped = self.env.unwrapped
         if hasattr(unwrapped, "_lives"):  # gymnasium AtariEnv tracks lives for its info
             unwrapped._lives = self.ale.lives()

@@ -147,7 +147,10 @@ class ResetToNovelState(Transform):
     * ``_reset``: for each sub-env being reset, once the previous epoch's memory
       is non-empty, restores a sampled state (with probability ``probability``)
       instead of the env's initial state, and writes that state's stored
-      novelty; in the first epoch it is a plain reset.
+      novelty; in the first epoch it is a plain reset. A restored state starts
+      a new episode with the full step cap (``restore(..., new_episode=True)``):
+      with the stored count, novel states late in an episode left episodes of
+      one step (FetchPickAndPlace: all of them, at its 50-step cap).
 
     Writes ``reset_from_memory`` (bool, whether the running episode started
     from memory) and ``memory_novelty`` (min / mean / max novelty of the
@@ -227,7 +230,7 @@ class ResetToNovelState(Transform):
             flags[i] = False
             if self.memory.previous_size and self._rng.random() < self.probability:
                 state, b = self.memory.sample()
-                obs = restore(env, state)
+                obs = restore(env, state, new_episode=True)
                 if shape == torch.Size([]):
                     tensordict_reset.update(obs)
                 else:

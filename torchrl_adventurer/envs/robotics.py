@@ -54,7 +54,9 @@ class FlatGoalObservation(gym.ObservationWrapper):
             "elapsed_steps": -1 if tl is None or tl._elapsed_steps is None else int(tl._elapsed_steps),
         }
 
-    def restore(self, state: dict) -> np.ndarray:
+    def restore(self, state: dict, *, new_episode: bool = False) -> np.ndarray:
+        """Restore a :meth:`snapshot`; ``new_episode=True`` starts the TimeLimit
+        count at 0 (a full episode from there) instead of the stored count."""
         import mujoco
 
         u = self.env.unwrapped
@@ -65,7 +67,7 @@ class FlatGoalObservation(gym.ObservationWrapper):
         mujoco.mj_forward(u.model, u.data)
         tl = _time_limit(self.env)
         if tl is not None and state["elapsed_steps"] >= 0:
-            tl._elapsed_steps = state["elapsed_steps"]
+            tl._elapsed_steps = 0 if new_episode else state["elapsed_steps"]
         return self.observation(u._get_obs())
 
 

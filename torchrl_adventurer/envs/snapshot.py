@@ -66,10 +66,14 @@ def snapshot(env: Any) -> dict:
     return snapshot_wrapper(env).snapshot()
 
 
-def restore(env: Any, state: dict):
+def restore(env: Any, state: dict, *, new_episode: bool = False):
     """Restore ``state``; returns the observation there (a TensorDict of the
-    observation keys for a TorchRL env, the gymnasium observation otherwise)."""
-    obs = snapshot_wrapper(env).restore(state)
+    observation keys for a TorchRL env, the gymnasium observation otherwise).
+
+    ``new_episode=True`` restarts the episode step count (the time limit) at 0,
+    so the restored state begins a full-length episode; the default keeps the
+    stored count, for an exact replay."""
+    obs = snapshot_wrapper(env).restore(state, new_episode=new_episode)
     base = env
     while isinstance(base, TransformedEnv):
         base = base.base_env
