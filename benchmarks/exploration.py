@@ -32,7 +32,9 @@ METHODS = {
 }
 FINAL = {  # metric -> how a run's final value is read
     "montezuma": ["train/rooms_visited", "train/cells_visited", "train/episode_return"],
-    "fetch_pick_and_place": ["train/success_rate", "train/episode_return"],
+    # eval/success: deterministic policy from the env's own resets, the fair
+    # comparison for adventurer_reset, whose training episodes start from memory states
+    "fetch_pick_and_place": ["train/success_rate", "eval/success", "train/episode_return"],
 }
 
 
@@ -61,7 +63,7 @@ def _final(run: Path, metric: str) -> float | None:
     rows = read_scalar(run, metric)
     if not len(rows):
         return None
-    tail = rows[-10:, 1] if metric.endswith(("episode_return", "success_rate")) else rows[-1:, 1]
+    tail = rows[-10:, 1] if metric.endswith(("episode_return", "success_rate", "success")) else rows[-1:, 1]
     return float(tail.mean())
 
 

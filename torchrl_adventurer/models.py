@@ -25,7 +25,7 @@ class AtariTrunk(nn.Module):
             nn.Conv2d(in_ch, 32, 8, 4), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU(),
             nn.Conv2d(64, 64, 3, 1), nn.ReLU(), nn.Flatten(), nn.Linear(3136, out), nn.ReLU(),
         )
-        # channels-last (NHWC) convs: about 1.3x faster forward + backward on CPU here
+        # channels-last (NHWC) convs: about 1.3x faster forward + backward on CPU (batch 512, profiled)
         self.net.to(memory_format=torch.channels_last)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:

@@ -67,8 +67,8 @@ class ConvDecoder(nn.Module):
     84 x 84), then two sub-pixel upsampling steps (a 3 x 3 conv to ``c * r**2``
     channels and ``PixelShuffle(r)``, Shi et al. 2016; ``c`` is ``channels[0]``,
     then the image's channels), cropped to ``H x W``.
-    On CPU this runs about 3x faster than a ``ConvTranspose2d`` mirror of the
-    trunk (``benchmarks/estimators.py``), with no checkerboard artefacts.
+    On CPU this ran about 3x faster than a ``ConvTranspose2d`` mirror of the
+    trunk (profiled at batch 256, 84 x 84), with no checkerboard artefacts.
     """
 
     def __init__(self, latent_dim: int, out_shape: Sequence[int], channels: Sequence[int], *, hidden: int = 0):
