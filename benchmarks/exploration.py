@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--out", default=None, help="aggregate: JSON path (a PNG of curves is written beside it)")
     p.add_argument("--quick", action="store_true", help="2,048 frames, small rollouts")
     p.add_argument("extra", nargs="*", help="more recipe key=value overrides")
-    args = p.parse_args(argv)
+    args = p.parse_intermixed_args(argv)  # recipe overrides may come before or after the options
     root = Path(args.root)
     extra = list(args.extra)
     if args.quick:
