@@ -20,12 +20,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _env_only(num_envs: int, batches: int, steps: int) -> dict:
+def _collector_sps(env, num_envs: int, batches: int, steps: int) -> dict:
+    """Random-policy collector SPS over ``batches`` batches, after a warm-up batch."""
     from torchrl.collectors import Collector
 
-    from torchrl_adventurer.envs.factory import make_env
-
-    collector = Collector(make_env("montezuma", num_envs=num_envs), None, frames_per_batch=num_envs * steps, total_frames=num_envs * steps * (batches + 1))
+    collector = Collector(env, None, frames_per_batch=num_envs * steps, total_frames=num_envs * steps * (batches + 1))
     it = iter(collector)
     next(it)  # warm-up batch
     t0, frames = time.perf_counter(), 0
@@ -35,22 +34,20 @@ def _env_only(num_envs: int, batches: int, steps: int) -> dict:
     return {"sps": frames / (time.perf_counter() - t0)}
 
 
+def _env_only(num_envs: int, batches: int, steps: int) -> dict:
+    from torchrl_adventurer.envs.factory import make_env
+
+    return _collector_sps(make_env("montezuma", num_envs=num_envs), num_envs, batches, steps)
+
+
 def _env_only_ale_vector(num_envs: int, batches: int, steps: int) -> dict:
     """The reference bound: ale-py's C++ ``AtariVectorEnv`` (no RAM cells, no
     state clone, so the recipe does not use it) through TorchRL's ``GymWrapper``."""
     from ale_py.vector_env import AtariVectorEnv
-    from torchrl.collectors import Collector
     from torchrl.envs import GymWrapper
 
     env = GymWrapper(AtariVectorEnv("montezuma_revenge", num_envs, autoreset_mode="SameStep", repeat_action_probability=0.25), categorical_action_encoding=True)
-    collector = Collector(env, None, frames_per_batch=num_envs * steps, total_frames=num_envs * steps * (batches + 1))
-    it = iter(collector)
-    next(it)
-    t0, frames = time.perf_counter(), 0
-    for batch in it:
-        frames += batch.numel()
-    collector.shutdown()
-    return {"sps": frames / (time.perf_counter() - t0)}
+    return _collector_sps(env, num_envs, batches, steps)
 
 
 def _recipe(novelty: str, num_envs: int, batches: int, steps: int) -> dict:

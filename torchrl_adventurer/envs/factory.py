@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
 
 from torchrl.envs import EnvBase, GymWrapper, RewardSum, SerialEnv, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
@@ -39,10 +38,6 @@ def make_single_env(name: str, *, seed: int = 0, sticky_prob: float = 0.25, max_
     return env
 
 
-def _wrapped(fn: Callable[[], EnvBase], wrap: Callable[[EnvBase], EnvBase]) -> EnvBase:
-    return wrap(fn())
-
-
 def make_env(
     name: str,
     *,
@@ -50,15 +45,11 @@ def make_env(
     seed: int = 0,
     sticky_prob: float = 0.25,
     max_episode_steps: int | None = None,
-    wrap_single: Callable[[EnvBase], EnvBase] | None = None,
 ) -> EnvBase:
     """``num_envs`` copies in a ``SerialEnv`` (seeds ``seed .. seed + num_envs - 1``),
-    with ``episode_reward`` (RewardSum). ``wrap_single`` is applied to each
-    single env first (per-env transforms such as ``ResetToNovelState``)."""
+    with ``episode_reward`` (RewardSum)."""
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     fns = [functools.partial(make_single_env, name, seed=seed + i, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps) for i in range(num_envs)]
-    if wrap_single is not None:
-        fns = [functools.partial(_wrapped, fn, wrap_single) for fn in fns]
     base = SerialEnv(num_envs, fns) if num_envs > 1 else fns[0]()
     return TransformedEnv(base, RewardSum(in_keys=["reward"], out_keys=["episode_reward"]))
