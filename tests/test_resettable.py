@@ -165,3 +165,11 @@ def test_restore_as_new_episode_restarts_the_step_cap(name):
     assert steps_to_truncation() == 5  # exact replay: the stored count
     restore(env, state, new_episode=True)
     assert steps_to_truncation() == 50  # a full episode from the restored state
+
+
+def test_reset_to_novel_state_refuses_envs_it_cannot_restore_in_process():
+    from torchrl.envs import ParallelEnv
+
+    env = ParallelEnv(2, lambda: make_single_env("fetch_pick_and_place"))
+    with pytest.raises(ValueError, match="SerialEnv of single envs"):
+        TransformedEnv(env, ResetToNovelState(NoveltyMemory(4)))
