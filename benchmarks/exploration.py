@@ -4,7 +4,10 @@ resettable premise), several seeds, IQM with bootstrap confidence intervals.
     python benchmarks/exploration.py run --env montezuma --frames 500000 --seeds 0 1 2
     python benchmarks/exploration.py run --env fetch_pick_and_place --frames 100000 --seeds 0 1 2
     python benchmarks/exploration.py aggregate --env montezuma --out runs/exploration/montezuma.json
+    python benchmarks/exploration.py aggregate --env montezuma --at-frames 131072 ...  # at a common budget
     python benchmarks/exploration.py run --quick ...                       # 2,048 frames a run
+
+Frames are agent steps (Atari: 4 emulator frames each, frameskip 4).
 
 Each (env, method, seed) is one run folder under --root; ``run`` skips finished
 runs and resumes unfinished ones from their checkpoint, so the grid can be
@@ -57,27 +60,41 @@ def run_one(root: Path, env: str, method: str, seed: int, frames: int, extra: li
     return "ran"
 
 
-def _final(run: Path, metric: str) -> float | None:
+def _final(run: Path, metric: str, at: int | None = None) -> float | None:
     from torchrl_adventurer.plotting import read_scalar
 
-    rows = read_scalar(run, metric)
+    rows = read_scalar(run, metric, at)
     if not len(rows):
         return None
     tail = rows[-10:, 1] if metric.endswith(("episode_return", "success_rate", "success")) else rows[-1:, 1]
     return float(tail.mean())
 
 
-def aggregate(root: Path, env: str) -> dict:
+def _frames_done(run: Path) -> int:
+    from torchrl_adventurer.plotting import read_scalar
+
+    rows = read_scalar(run, "time/sps")
+    return int(rows[-1, 0]) if len(rows) else 0
+
+
+def aggregate(root: Path, env: str, at: int | None = None) -> dict:
+    """IQM and 95 % bootstrap CI over seeds of each method's final metrics; with
+    ``at``, read every run as it stood at ``at`` frames and leave out the runs
+    that have not got that far (listed under "incomplete")."""
     from torchrl.collectors import bootstrap_estimate
 
     res: dict = {}
     for method in METHODS:
         runs = sorted((root / env / method).glob("seed*"))
-        if not runs:
+        incomplete = [r.name for r in runs if at is not None and _frames_done(r) < at]
+        runs = [r for r in runs if r.name not in incomplete]
+        if not runs and not incomplete:
             continue
-        res[method] = {"seeds": len(runs)}
+        res[method] = {"seeds": len(runs), "frames": min((_frames_done(r) for r in runs), default=0) if at is None else at}
+        if incomplete:
+            res[method]["incomplete"] = incomplete
         for metric in FINAL.get(env, ["train/episode_return"]):
-            vals = [v for v in (_final(r, metric) for r in runs) if v is not None]
+            vals = [v for v in (_final(r, metric, at) for r in runs) if v is not None]
             if not vals:
                 continue
             est = bootstrap_estimate(torch.tensor(vals, dtype=torch.float64), statistic="iqm", generator=torch.Generator().manual_seed(0))
@@ -94,6 +111,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--frames", type=int, default=500_000)
     p.add_argument("--root", default="runs/exploration")
     p.add_argument("--out", default=None, help="aggregate: JSON path (a PNG of curves is written beside it)")
+    p.add_argument("--at-frames", type=int, default=None, help="aggregate: read the runs as they stood at this many frames")
     p.add_argument("--quick", action="store_true", help="2,048 frames, small rollouts")
     p.add_argument("extra", nargs="*", help="more recipe key=value overrides")
     args = p.parse_intermixed_args(argv)  # recipe overrides may come before or after the options
@@ -106,15 +124,15 @@ def main(argv: list[str] | None = None) -> dict:
         status = {f"{m}/seed{s}": run_one(root, args.env, m, s, args.frames, extra) for m in args.methods for s in args.seeds}
         print(json.dumps(status))
         return status
-    res = aggregate(root, args.env)
+    res = aggregate(root, args.env, args.at_frames)
     out = Path(args.out or root / f"{args.env}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))
     from torchrl_adventurer.plotting import plot_runs
 
-    runs = [r for m in METHODS for r in sorted((root / args.env / m).glob("seed*"))]
+    runs = [r for m in METHODS for r in sorted((root / args.env / m).glob("seed*")) if args.at_frames is None or _frames_done(r) >= args.at_frames]
     if runs:
-        plot_runs(runs, out.with_suffix(".png"), metrics=tuple(FINAL.get(args.env, ["train/episode_return"])))
+        plot_runs(runs, out.with_suffix(".png"), metrics=tuple(FINAL.get(args.env, ["train/episode_return"])), max_frames=args.at_frames)
     lines = ["| method | seeds | " + " | ".join(FINAL.get(args.env, [])) + " |", "|---|---|" + "---|" * len(FINAL.get(args.env, []))]
     for method, r in res.items():
         cells = [f"{r[m]['iqm']:.2f} [{r[m]['ci_low']:.2f}, {r[m]['ci_high']:.2f}]" if m in r else "-" for m in FINAL.get(args.env, [])]

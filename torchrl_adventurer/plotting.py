@@ -11,25 +11,28 @@ import numpy as np
 __all__ = ["read_scalar", "plot_runs"]
 
 
-def read_scalar(run_dir: str | Path, metric: str) -> np.ndarray:
-    """``[[step, value], ...]`` of one metric of one run (empty if never logged)."""
+def read_scalar(run_dir: str | Path, metric: str, max_frames: int | None = None) -> np.ndarray:
+    """``[[step, value], ...]`` of one metric of one run (empty if never logged),
+    only the rows logged at or before ``max_frames`` when it is given."""
     path = Path(run_dir) / "csv" / "scalars" / f"{metric}.csv"
     if not path.is_file():
         return np.zeros((0, 2))
     rows = [line.split(",") for line in path.read_text().splitlines() if line.strip()]
-    return np.array([[float(a), float(b)] for a, b in rows]).reshape(-1, 2)
+    out = np.array([[float(a), float(b)] for a, b in rows]).reshape(-1, 2)
+    return out if max_frames is None else out[out[:, 0] <= max_frames]
 
 
 def _label(run_dir: Path) -> str:
     cfg = run_dir / "config.json"
     if cfg.is_file():
         c = json.loads(cfg.read_text())
-        return f"{c.get('env', '?')} / {c.get('novelty', '?')}"
+        return f"{c.get('env', '?')} / {c.get('novelty', '?')}" + (" / resettable" if c.get("resettable") else "")
     return run_dir.name
 
 
-def plot_runs(run_dirs: list[str | Path], out_png: str | Path, metrics: tuple[str, ...] = ("train/episode_return",), points: int = 50) -> Path:
-    """Mean and std band over the runs (seeds) sharing a label, one panel per metric."""
+def plot_runs(run_dirs: list[str | Path], out_png: str | Path, metrics: tuple[str, ...] = ("train/episode_return",), points: int = 50, max_frames: int | None = None) -> Path:
+    """Mean and std band over the runs (seeds) sharing a label (env, estimator,
+    resettable or not), one panel per metric, up to ``max_frames`` if given."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -41,7 +44,7 @@ def plot_runs(run_dirs: list[str | Path], out_png: str | Path, metrics: tuple[st
     fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 3.5), squeeze=False)
     for ax, metric in zip(axes[0], metrics):
         for label, dirs in sorted(groups.items()):
-            curves = [c for c in (read_scalar(d, metric) for d in dirs) if len(c)]
+            curves = [c for c in (read_scalar(d, metric, max_frames) for d in dirs) if len(c)]
             if not curves:
                 continue
             hi = min(c[-1, 0] for c in curves)
