@@ -71,7 +71,12 @@ def test_multi_collector_recipe_runs(tmp_path):
     assert load_checkpoint(out / "checkpoint.pt")["frames"] == 128
 
 
-def test_multi_collector_workers_use_the_trainers_estimator(tmp_path):
+def _log_prob(actor, batch):
+    with torch.no_grad():
+        return actor.get_dist(batch.exclude("action_log_prob").clone()).log_prob(batch["action"])
+
+
+def test_multi_collector_workers_use_the_trainers_estimator_and_policy(tmp_path):
     cfg = parse_overrides([*TINY, "env=montezuma", "collector=multi", "num_workers=2", "total_frames=192", SMALL_NETS])
     env = make_env(cfg.env)
     actor = make_models(env.observation_spec, env.action_spec, atari=True).actor
@@ -85,6 +90,13 @@ def test_multi_collector_workers_use_the_trainers_estimator(tmp_path):
             before = novelty.estimator.score(states)
             trainer.step(states.reshape(-1, 1, 84, 84))  # the trainer's update, in the main process
             assert not torch.allclose(before, novelty.estimator.score(states))  # it changed the scores
+            # the batch was collected with the trainer's latest policy weights
+            torch.testing.assert_close(batch["action_log_prob"], _log_prob(actor, batch), rtol=1e-4, atol=1e-4)
+            with torch.no_grad():
+                for p in actor.parameters():
+                    p.add_(0.05 * torch.randn_like(p))
+            assert not torch.allclose(batch["action_log_prob"], _log_prob(actor, batch), atol=1e-3)
+            collector.update_policy_weights_()  # what the recipe does after each PPO update
     finally:
         collector.shutdown()
     assert i == 2

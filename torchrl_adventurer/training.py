@@ -8,6 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import Compose, EnvBase
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from .config import PPOConfig
 from .envs.factory import is_atari, make_env, novelty_key
@@ -67,10 +68,11 @@ def make_collector(cfg: PPOConfig, actor, novelty: NoveltyTransform | None, *, t
     recipe). ``multi``: a ``MultiSyncCollector`` whose workers score novelty in
     their envs with the estimator's weights in shared memory (workers are
     forked), so every in-place optimiser step is what the workers use for
-    their next batch."""
+    their next batch. The policy is feed-forward, so the collectors are told not
+    to add TorchRL's recurrent-policy transforms (InitTracker, primers)."""
     if cfg.collector == "single":
         env = make_worker_env(cfg, 0, cfg.num_envs, novelty if cfg.resettable else None)
-        return Collector(env, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device=cfg.device, storing_device="cpu", env_device="cpu")
+        return Collector(env, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device=cfg.device, storing_device="cpu", env_device="cpu", auto_register_policy_transforms=False)
     if novelty is not None:
         # Workers must hold the very storages the trainer updates: share them,
         # and fork the workers (spawn would pickle the estimator by value, and
@@ -79,7 +81,13 @@ def make_collector(cfg: PPOConfig, actor, novelty: NoveltyTransform | None, *, t
         torch.multiprocessing.set_start_method("fork", force=True)
     per_worker = cfg.num_envs // cfg.num_workers
     fns = [functools.partial(make_worker_env, cfg, w, per_worker, novelty) for w in range(cfg.num_workers)]
-    return MultiSyncCollector(fns, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device="cpu", storing_device="cpu", cat_results=0)
+    return MultiSyncCollector(
+        fns, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device="cpu", storing_device="cpu", cat_results=0,
+        auto_register_policy_transforms=False,
+        # the recipe calls update_policy_weights_() after each update: workers copy the
+        # new weights between two policy calls, never reading a half-updated policy
+        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+    )
 
 
 @torch.no_grad()
