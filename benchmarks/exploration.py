@@ -1,9 +1,9 @@
 """Exploration benchmark: PPO vs PPO + RND vs Adventurer (with and without the
 resettable premise), several seeds, IQM with bootstrap confidence intervals.
 
-    python benchmarks/exploration.py run --env montezuma --frames 500000 --seeds 0 1 2
+    python benchmarks/exploration.py run eval_every=0 --env montezuma --frames 262144 --seeds 0 1 2
     python benchmarks/exploration.py run --env fetch_pick_and_place --frames 100000 --seeds 0 1 2
-    python benchmarks/exploration.py aggregate --env montezuma --out runs/exploration/montezuma.json
+    python benchmarks/exploration.py aggregate --env montezuma --out results/exploration/montezuma.json
     python benchmarks/exploration.py aggregate --env montezuma --at-frames 131072 ...  # at a common budget
     python benchmarks/exploration.py run --quick ...                       # 2,048 frames a run
 
