@@ -115,6 +115,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--quick", action="store_true", help="2,048 frames, small rollouts")
     p.add_argument("extra", nargs="*", help="more recipe key=value overrides")
     args = p.parse_intermixed_args(argv)  # recipe overrides may come before or after the options
+    if args.at_frames is not None and args.at_frames <= 0:
+        p.error(f"--at-frames must be a positive number of frames, got {args.at_frames}")
     root = Path(args.root)
     extra = list(args.extra)
     if args.quick:

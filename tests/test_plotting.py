@@ -60,3 +60,9 @@ def test_aggregate_at_a_budget_leaves_out_runs_short_of_it(tmp_path):
     at = mod.aggregate(tmp_path, "montezuma", at=3072)
     assert at["adventurer"] == {"seeds": 0, "frames": 3072, "incomplete": ["seed0"]}
     assert at["ppo"]["train/cells_visited"]["iqm"] == pytest.approx(6144.0)
+
+
+def test_aggregate_refuses_a_budget_that_is_not_positive(capsys):
+    with pytest.raises(SystemExit):
+        _exploration().main(["aggregate", "--at-frames", "0"])
+    assert "--at-frames must be a positive number of frames" in capsys.readouterr().err
