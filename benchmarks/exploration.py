@@ -77,6 +77,14 @@ def _frames_done(run: Path) -> int:
     return int(rows[-1, 0]) if len(rows) else 0
 
 
+def _runs_at(root: Path, env: str, method: str, at: int | None) -> tuple[dict[Path, int], list[str]]:
+    """The method's runs that reached ``at`` frames (all of them without ``at``),
+    each with its frame count, and the names of those that did not."""
+    done = {r: _frames_done(r) for r in sorted((root / env / method).glob("seed*"))}
+    incomplete = [r.name for r, n in done.items() if at is not None and n < at]
+    return {r: n for r, n in done.items() if r.name not in incomplete}, incomplete
+
+
 def aggregate(root: Path, env: str, at: int | None = None) -> dict:
     """IQM and 95 % bootstrap CI over seeds of each method's final metrics; with
     ``at``, read every run as it stood at ``at`` frames and leave out the runs
@@ -85,12 +93,10 @@ def aggregate(root: Path, env: str, at: int | None = None) -> dict:
 
     res: dict = {}
     for method in METHODS:
-        runs = sorted((root / env / method).glob("seed*"))
-        incomplete = [r.name for r in runs if at is not None and _frames_done(r) < at]
-        runs = [r for r in runs if r.name not in incomplete]
+        runs, incomplete = _runs_at(root, env, method, at)
         if not runs and not incomplete:
             continue
-        res[method] = {"seeds": len(runs), "frames": min((_frames_done(r) for r in runs), default=0) if at is None else at}
+        res[method] = {"seeds": len(runs), "frames": min(runs.values(), default=0) if at is None else at}
         if incomplete:
             res[method]["incomplete"] = incomplete
         for metric in FINAL.get(env, ["train/episode_return"]):
@@ -132,7 +138,7 @@ def main(argv: list[str] | None = None) -> dict:
     out.write_text(json.dumps(res, indent=2))
     from torchrl_adventurer.plotting import plot_runs
 
-    runs = [r for m in METHODS for r in sorted((root / args.env / m).glob("seed*")) if args.at_frames is None or _frames_done(r) >= args.at_frames]
+    runs = [r for m in METHODS for r in _runs_at(root, args.env, m, args.at_frames)[0]]
     if runs:
         plot_runs(runs, out.with_suffix(".png"), metrics=tuple(FINAL.get(args.env, ["train/episode_return"])), max_frames=args.at_frames)
     lines = ["| method | seeds | " + " | ".join(FINAL.get(args.env, [])) + " |", "|---|---|" + "---|" * len(FINAL.get(args.env, []))]
