@@ -9,7 +9,10 @@ venv with envpool 1.2.5 (whose env is gymnasium-style: the scripts'
 ``RecordEpisodeStatistics`` adapted to the 5-tuple step, ``done = terminated
 or truncated``, and the read-only ``num_envs`` / ``single_*_space`` attributes
 no longer assigned; nothing algorithmic changed), with ``--env-id
-MontezumaRevenge-v5 --num-envs 16 --num-steps 128 --no-cuda``. Our recipe runs
+MontezumaRevenge-v5 --num-envs 16 --num-steps 128`` on the CPU (``--no-cuda``,
+or ``--cuda False`` for the argparse versions). The issue named CleanRL commit
+fe8d8a0; the copies at hand were ``ppo_atari_envpool.py`` at 71eb95f and
+``ppo_rnd_envpool.py`` at 58318ec (the results JSON records what was run). Our recipe runs
 ``env=montezuma num_envs=16 rollout_steps=128`` with ``novelty=none``, ``rnd``
 and ``bigan``. Every run does ``--iterations`` batches of 2,048 steps, the
 five one after another, nothing else on the machine.
@@ -37,11 +40,17 @@ ROOT = Path(__file__).resolve().parents[1]
 STEPS_PER_BATCH = 16 * 128
 
 
+def _cpu_flag(python: str, script: Path) -> list[str]:
+    """CleanRL's tyro scripts take ``--no-cuda``, its older argparse ones ``--cuda False``."""
+    helptext = subprocess.run([python, str(script), "--help"], capture_output=True, text=True).stdout
+    return ["--no-cuda"] if "--no-cuda" in helptext else ["--cuda", "False"]
+
+
 def cleanrl_sps(python: str, script: Path, iterations: int) -> dict:
     """Steps per second between CleanRL's 2nd and last ``SPS:`` prints."""
     with tempfile.TemporaryDirectory() as cwd:
         cmd = [python, str(script), "--env-id", "MontezumaRevenge-v5", "--num-envs", "16", "--num-steps", "128",
-               "--total-timesteps", str(iterations * STEPS_PER_BATCH), "--no-cuda"]
+               "--total-timesteps", str(iterations * STEPS_PER_BATCH), *_cpu_flag(python, script)]
         proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
     if proc.returncode:
         raise RuntimeError(f"{script.name} failed:\n{proc.stderr[-2000:]}")
@@ -70,12 +79,14 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--cleanrl-dir", required=True, help="folder with CleanRL's ppo_atari_envpool.py and ppo_rnd_envpool.py")
     p.add_argument("--cleanrl-python", required=True, help="python of a venv with envpool, gym and CleanRL's requirements")
     p.add_argument("--iterations", type=int, default=30)
+    p.add_argument("--cleanrl-commits", default="", help="what was run, recorded in the JSON (e.g. 'ppo_atari_envpool 71eb95f, ppo_rnd_envpool 58318ec')")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     d = Path(args.cleanrl_dir)
     res = {
-        "settings": {"env": "MontezumaRevenge-v5", "num_envs": 16, "num_steps": 128, "iterations": args.iterations},
+        "settings": {"env": "MontezumaRevenge-v5", "num_envs": 16, "num_steps": 128, "iterations": args.iterations,
+                     "cleanrl_commits": args.cleanrl_commits},
         "cleanrl_ppo": cleanrl_sps(args.cleanrl_python, d / "ppo_atari_envpool.py", args.iterations),
         "ours_ppo": ours_sps("none", args.iterations),
         "cleanrl_ppo_rnd": cleanrl_sps(args.cleanrl_python, d / "ppo_rnd_envpool.py", args.iterations),

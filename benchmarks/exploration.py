@@ -16,8 +16,15 @@ estimator (and the policy for ``random``).
 Frames are agent steps (Atari: 4 emulator frames each, frameskip 4).
 
 Each (env, method, seed) is one run folder under --root; ``run`` skips finished
-runs and resumes unfinished ones from their checkpoint, so the grid can be
-spread over several sessions. ``aggregate`` reads every run's CSV metrics.
+runs and resumes unfinished ones from their checkpoint. A finished run is
+exported at once to ``--export`` (``results/exploration/runs``, committed): its
+config and the CSVs of the metrics that ``aggregate`` and the curves read, a
+few hundred kB, not its checkpoint. ``run`` also skips runs found finished
+there, so a grid can be spread over machines whose ``runs/`` is not kept.
+``aggregate`` reads every run's CSV metrics under ``--root``; point it at the
+export folder to aggregate a grid run in several sessions:
+
+    python benchmarks/exploration.py aggregate --env multiroom --root results/exploration/runs --out results/exploration/minigrid_multiroom.json
 """
 
 from __future__ import annotations
@@ -58,18 +65,48 @@ def arm_args(method: str, intrinsic_norm: str) -> list[str]:
     return args
 
 
-def run_one(root: Path, env: str, method: str, seed: int, frames: int, extra: list[str], intrinsic_norm: str = "rnd") -> str:
+def exported_metrics(env: str) -> tuple[str, ...]:
+    """What :func:`export_run` keeps of a run: what ``aggregate`` and its curves read."""
+    from torchrl_adventurer.training import DIAGNOSTICS
+
+    return (*final_metrics(env), *DIAGNOSTICS, "time/sps", "novelty/intrinsic_reward_mean")
+
+
+def export_run(run: Path, dest: Path, env: str) -> Path:
+    """Copy a finished run's config and metric CSVs (not its checkpoint) to ``dest``."""
+    import shutil
+
+    dest.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(run / "config.json", dest / "config.json")
+    for metric in exported_metrics(env):
+        src = run / "csv" / "scalars" / f"{metric}.csv"
+        if src.is_file():
+            (dest / "csv" / "scalars" / metric).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / "csv" / "scalars" / f"{metric}.csv")
+    return dest
+
+
+def run_one(root: Path, env: str, method: str, seed: int, frames: int, extra: list[str], intrinsic_norm: str = "rnd",
+            export: Path | None = None) -> str:
+    """Run (or resume) one grid cell; ``"exported"`` if ``export`` holds it finished already."""
     from torchrl_adventurer.checkpoint import load_checkpoint
 
     out = run_dir(root, env, method, seed)
+    done_at = None if export is None else run_dir(export, env, method, seed)
+    if done_at is not None and _frames_done(done_at) >= frames:
+        return "exported"
     ckpt = out / "checkpoint.pt"
     args = [f"env={env}", f"seed={seed}", f"total_frames={frames}", f"output_dir={out}", "progress=false", *arm_args(method, intrinsic_norm), *extra]
     if ckpt.is_file():
         done = int(load_checkpoint(ckpt)["frames"])
         if done >= frames:
+            if done_at is not None:
+                export_run(out, done_at, env)
             return "done"
         args.append(f"resume={ckpt}")
     subprocess.run([sys.executable, str(ROOT / "recipes" / "ppo_adventurer.py"), *args], check=True, cwd=ROOT)
+    if done_at is not None:
+        export_run(out, done_at, env)
     return "ran"
 
 
@@ -129,6 +166,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--frames", type=int, default=500_000)
     p.add_argument("--root", default="runs/exploration")
+    p.add_argument("--export", default=str(ROOT / "results" / "exploration" / "runs"), help="run: copy finished runs' metrics here ('' for none)")
     p.add_argument("--out", default=None, help="aggregate: JSON path (a PNG of curves is written beside it)")
     p.add_argument("--at-frames", type=int, default=None, help="aggregate: read the runs as they stood at this many frames")
     p.add_argument("--quick", action="store_true", help="2,048 frames, small rollouts")
@@ -143,7 +181,8 @@ def main(argv: list[str] | None = None) -> dict:
         args.frames = 2048
         extra += ["num_envs=4", "rollout_steps=64", "eval_every=0", "obs_norm_warmup=64"]
     if args.command == "run":
-        status = {f"{m}/seed{s}": run_one(root, args.env, m, s, args.frames, extra, args.intrinsic_norm) for m in args.methods for s in args.seeds}
+        export = Path(args.export) if args.export and not args.quick else None  # --quick runs are smoke runs: not kept
+        status = {f"{m}/seed{s}": run_one(root, args.env, m, s, args.frames, extra, args.intrinsic_norm, export) for m in args.methods for s in args.seeds}
         print(json.dumps(status))
         return status
     res = aggregate(root, args.env, args.at_frames)

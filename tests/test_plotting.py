@@ -5,7 +5,9 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
+from torchrl_adventurer.checkpoint import save_checkpoint
 from torchrl_adventurer.plotting import _label, plot_runs, read_scalar
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,3 +68,22 @@ def test_aggregate_refuses_a_budget_that_is_not_positive(capsys):
     with pytest.raises(SystemExit):
         _exploration().main(["aggregate", "--at-frames", "0"])
     assert "--at-frames must be a positive number of frames" in capsys.readouterr().err
+
+
+def test_finished_runs_are_exported_and_not_rerun(tmp_path, monkeypatch):
+    # a grid spread over machines: the export holds the metrics (no checkpoint),
+    # aggregate reads it like run folders, and run() skips what it holds
+    mod = _exploration()
+    run = _fake_run(mod.run_dir(tmp_path / "runs", "montezuma", "ppo", 0), [1024, 2048], [3.0, 4.0], novelty="none")
+    (run / "csv" / "scalars" / "train" / "loss_critic.csv").write_text("1024,0.5\n")
+    save_checkpoint({"frames": 2048, "weights": torch.zeros(1000)}, run / "checkpoint.pt")
+    export = tmp_path / "export"
+    dest = mod.export_run(run, mod.run_dir(export, "montezuma", "ppo", 0), "montezuma")
+    kept = sorted(str(p.relative_to(dest)) for p in dest.rglob("*") if p.is_file())
+    assert kept == ["config.json", "csv/scalars/time/sps.csv", "csv/scalars/train/binned_cells.csv", "csv/scalars/train/rooms_visited.csv"]
+    assert mod.aggregate(export, "montezuma")["ppo"]["train/binned_cells"]["per_seed"] == [4.0]
+
+    ran = []
+    monkeypatch.setattr(mod.subprocess, "run", lambda *a, **k: ran.append(a))
+    assert mod.run_one(tmp_path / "runs", "montezuma", "ppo", 0, 2048, [], export=export) == "exported"
+    assert mod.run_one(tmp_path / "runs", "montezuma", "ppo", 0, 4096, [], export=export) == "ran" and len(ran) == 1
