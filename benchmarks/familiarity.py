@@ -48,7 +48,9 @@ SHAPE = (1, 84, 84)
 # configuration as (registered name, estimator kwargs, trainer kwargs)
 CONFIGS = {
     # the BiGAN before EMA scoring and the slower discriminator (bigan.py's docstring)
-    "bigan_before": ("bigan", {"ema_decay": 0.0}, {"lr": {"discriminator": 2e-4, "generator": 1e-3}}),
+    "bigan_before": ("bigan", {"ema_decay": 0.0, "recon_loss": "l1"}, {"lr": {"discriminator": 2e-4, "generator": 1e-3}}),
+    # EMA scoring and the slow discriminator, but the L1 cycle-consistency loss and E/G at 1e-3
+    "bigan_l1": ("bigan", {"recon_loss": "l1"}, {"lr": {"discriminator": 2e-5, "generator": 1e-3}}),
 }
 NEW_ROOM_SHARE = 0.25
 HELD_OUT = 1024

@@ -34,19 +34,23 @@ def test_other_game_stops_being_novel_once_trained_on(atari_frames):
 def test_gravitar_becomes_less_novel_once_trained_on(atari_frames, gravitar_frames):
     # Gravitar is the hard case: sparse moving sprites on black and two screens
     # (see the fixture) leave more pixels to reconstruct than Montezuma's rooms.
-    # Before the slower discriminator and the EMA scoring copy: AUROC 0.98;
-    # with them 0.78. Issue 12's target is 0.75 (Breakout meets it, above):
-    # not met yet, so this guards the gain, at 0.85.
+    # AUROC 0.98 before the slower discriminator and the EMA scoring copy,
+    # 0.78 with them, 0.64 with the squared term in the cycle-consistency loss;
+    # issue 12's target is 0.75.
     half = gravitar_frames.shape[0] // 2
     est = _fit(torch.cat([atari_frames["train"][:half], gravitar_frames[:half]]), steps=500)
-    assert auroc(est.score(atari_frames["heldout"]), est.score(gravitar_frames[half:])) <= 0.85
+    a = auroc(est.score(atari_frames["heldout"]), est.score(gravitar_frames[half:]))
+    assert a <= 0.75, a
 
 
 def test_an_update_makes_the_states_it_trained_on_more_familiar(atari_frames):
     # NoveltyTrainer.update is the recipe's schedule (16 steps of 64 on 1,024
     # states). Each update must lower the novelty of its own states, also once
     # the estimator has seen them before. With the discriminator at 2e-4 and no
-    # EMA copy the drops were 4.28, -0.32, 0.15, -0.42; now 4.41, 2.01, 0.99, 0.42.
+    # EMA copy the drops were 4.28, -0.32, 0.15, -0.42; with them 4.41, 2.01, 0.99,
+    # 0.42; now 4.86, 1.86, 0.78, 0.40. A squared cycle term alone (recon_loss='l2')
+    # fails here: a negative drop on the 2nd or 3rd update for each of 4 init
+    # seeds, e.g. 3.57, 0.39, -1.07, 0.28 (see the BiGANNovelty docstring).
     est = BiGANNovelty((1, 84, 84))
     trainer = NoveltyTrainer(est)
     gen = torch.Generator().manual_seed(0)

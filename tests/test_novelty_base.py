@@ -54,6 +54,8 @@ def test_registry_errors_and_config_validation():
         BiGANNovelty((8,), alpha=1.5)
     with pytest.raises(ValueError, match="observation_shape"):
         BiGANNovelty((4, 4))
+    with pytest.raises(ValueError, match="recon_loss must be one of .*'l2'.*got 'mse'"):
+        BiGANNovelty((8,), recon_loss="mse")
     with pytest.raises(ValueError, match="learning rates"):
         NoveltyTrainer(BiGANNovelty((8,)), lr=-1.0)
 

@@ -16,6 +16,12 @@ from .networks import ConvDecoder, conv_out_dim, conv_trunk, lrelu, mlp
 
 __all__ = ["BiGANNovelty"]
 
+_RECON_LOSSES = {
+    "l1": lambda e: e.abs().mean(),
+    "l2": lambda e: e.square().mean(),
+    "l1+l2": lambda e: e.abs().mean() + e.square().mean(),
+}
+
 
 class BiGANNovelty(NoveltyEstimator):
     """BiGAN novelty estimator: encoder E, generator G, joint discriminator D(s, z).
@@ -41,17 +47,35 @@ class BiGANNovelty(NoveltyEstimator):
       RND does). Raw [0, 1] frames let the score follow image brightness; the
       normalised space makes every pixel that the training states keep constant
       count, which is exactly where a new room or a new game differs.
-    * **An explicit cycle-consistency term** ``recon_weight * mean|s - G(E(s))|``
-      in the E/G loss (ALICE, Li et al. 2017), and a large weight on it. The
-      pure Eq. 3 objective only reaches ``G(E(s)) ~ s`` at the game's optimum,
-      which a few hundred updates never approach, so L_G separated nothing and
-      training on another game did not make it familiar. With weights 1 or 10
-      the adversarial gradient (about 100x an element-mean L1's) still
-      dominated E/G: reconstructions stayed at the mean image and the score on
-      a second game swung between AUROC 0 and 1. At 300 the reconstruction
-      leads, the adversarial game shapes the latent, and both games
-      reconstruct within 200 updates. ``recon_weight=0`` gives the pure objective.
-    * **A much faster E/G than D** (Adam 1e-3 against 2e-5, ``default_lr``):
+    * **An explicit cycle-consistency term** ``recon_weight * (mean|e| + mean e^2)``,
+      ``e = s - G(E(s))``, in the E/G loss (ALICE, Li et al. 2017), and a
+      large weight on it. The pure Eq. 3 objective only reaches
+      ``G(E(s)) ~ s`` at the game's optimum, which a few hundred updates never
+      approach, so L_G separated nothing and training on another game did not
+      make it familiar. With weights 1 or 10 the adversarial gradient (about
+      100x an element-mean L1's) still dominated E/G: reconstructions stayed
+      at the mean image and the score on a second game swung between AUROC 0
+      and 1. At 300 the reconstruction leads, the adversarial game shapes the
+      latent, and both games reconstruct within 200 updates.
+      ``recon_weight=0`` gives the pure objective.
+    * **A squared error beside the L1 in that term** (``recon_loss="l1+l2"``;
+      the score keeps Eq. 4's L1). With the L1 alone every pixel pulls with
+      the same force whatever its error, so a newly visited room (normalised
+      errors near the +-5 clip) was learnt no faster than a familiar room's
+      last details: in ``benchmarks/familiarity.py`` (4 batches that are 25 %
+      a new room) its excess novelty fell 70-71 % where RND's fell 99 %, and
+      Gravitar stayed novel on the mixed-game condition below (AUROC 0.78).
+      The squared error weighs each pixel's pull by its error, as RND's
+      predictor loss does, so the new states' large errors lead. The squared
+      error alone (``"l2"``) familiarised as fast (94 % / 89 %, seeds 0 / 1)
+      but ignores the many small errors that make up most of Eq. 4's L1
+      early in training: on the second and third updates of a fresh
+      estimator the L1 of the states just trained on *rose*
+      (familiarity_drop -0.7 to -1.1 over 4 init seeds). With both terms
+      and E/G at 1.5e-3 (below): 94 % / 88 %, Gravitar AUROC 0.64, and every
+      update lowers its own states' novelty. ``recon_loss="l1"`` at 1e-3
+      was the configuration before.
+    * **A much faster E/G than D** (Adam 1.5e-3 against 2e-5, ``default_lr``):
       the autoencoding path must learn in a few hundred updates. With D at
       2e-4 and the recipe's schedule (``NoveltyTrainer.update``, 16 steps a
       batch) D kept moving its features f_D under the scores: the novelty of
@@ -72,9 +96,11 @@ class BiGANNovelty(NoveltyEstimator):
       6.5) also fed E/G an adversarial gradient that slowed the reconstruction
       of a new room. At 2e-5: L_D 0.04 -> 0.10, mean drop +0.22 (RND +0.22),
       and a new room's excess novelty 70-71 % lower after 4 mixed batches
-      instead of 40-59 % (seeds 0, 1; 1e-5: 67 %, seed 0). A faster E/G does
-      not help: at 1.5e-3 familiarisation rebounds after a few mixed batches,
-      at 2e-3 the decoder dies on the first.
+      instead of 40-59 % (seeds 0, 1; 1e-5: 67 %, seed 0), all with E/G at
+      1e-3 and the L1 cycle loss. With that loss a faster E/G did not help
+      (at 1.5e-3 familiarisation rebounded after a few mixed batches, at 2e-3
+      the decoder died on the first); with the squared term beside it,
+      1.5e-3 gave 92 % against 81 % at 1e-3 (seed 0, 20 warm-up batches).
     * **Scoring with an EMA copy** (``ema_decay=0.9``, as the
       Efficient-GAN-Anomaly-Detection code of Zenati et al. scores): Eq. 4 is
       evaluated with an exponential moving average of E, G and D's feature
@@ -85,26 +111,16 @@ class BiGANNovelty(NoveltyEstimator):
       Gravitar AUROC below was 0.96). It averages about the last 10 steps,
       less than one update, so it barely slows familiarisation; it costs
       memory, not scoring time (0.99x the live networks' rate). With both changes
-      an update lowers the novelty of the states it trained on
-      (``tests/test_bigan_frames.py``), but only by about 0 to 0.1 sd once a
-      run is past its first 5k steps, against RND's 0.25
-      (``results/exploration/montezuma_check_32k.png``), and a newly visited
-      room loses 70 % of its excess novelty in 4 batches against RND's 99 %
-      (``results/familiarity/``; 40-59 % before these changes). The mixed-game
-      condition on Gravitar (500 steps of 64 on half Montezuma, half Gravitar;
-      held-out Gravitar against held-out Montezuma) went from AUROC 0.98 to
-      0.78: better, not yet the 0.75 that Breakout meets. ``ema_decay=0``
-      scores with the live networks.
+      (and the L1 cycle loss of that time) an update lowered the novelty of
+      the states it trained on (``tests/test_bigan_frames.py``), a newly
+      visited room lost 70 % of its excess novelty in 4 batches instead of
+      40-59 %, and the mixed-game condition on Gravitar (500 steps of 64 on
+      half Montezuma, half Gravitar; held-out Gravitar against held-out
+      Montezuma) went from AUROC 0.98 to 0.78; the squared cycle term (above)
+      did the rest. ``ema_decay=0`` scores with the live networks.
     * **Spectral norm on every D layer** (Miyato et al. 2018) keeps D from
       overpowering E/G, so the adversarial terms stay informative and L_D
       stays bounded.
-
-    What is left is the pace at which E and G learn a new room: over the 64
-    steps of 4 mixed batches a new room's held-out L_G falls from 2.5 to about
-    0.8 (room 1's: 0.03), where RND's excess is gone after one batch. A plain
-    autoencoder of this shape, trained on the new room alone, reaches 1.1 in
-    those 64 steps, so the reconstruction path's pace under Adam at 1e-3, not
-    the adversarial game, sets it.
 
     Args:
         observation_shape: ``(D,)`` selects the MLP variant, ``(C, H, W)`` the
@@ -117,8 +133,9 @@ class BiGANNovelty(NoveltyEstimator):
         channels: conv widths of E, G and D (conv variant). Default: (16, 32, 32),
             half RND's widths: three such nets score faster than RND's two.
         hidden: MLP width (vector variant) and D's joint width. Default: 256.
-        recon_weight: weight of the cycle-consistency term (an element-mean
-            L1). Default: 300.
+        recon_weight: weight of the cycle-consistency term. Default: 300.
+        recon_loss: its per-element error, ``"l2"`` (squared), ``"l1"`` or
+            ``"l1+l2"`` (their sum). Default: ``"l1+l2"``.
         ema_decay: decay of the EMA copy that scores (0: score with the live
             networks). Default: 0.9.
         normalize_obs: keep a per-element running input normaliser. Default: True.
@@ -135,7 +152,7 @@ class BiGANNovelty(NoveltyEstimator):
 
     loss_keys = ("loss_discriminator", "loss_generator", "loss_reconstruction")
     _SCORED = ("encoder", "generator", "d_x", "d_z", "d_joint")
-    default_lr = {"discriminator": 2e-5, "generator": 1e-3}
+    default_lr = {"discriminator": 2e-5, "generator": 1.5e-3}
 
     def __init__(
         self,
@@ -147,6 +164,7 @@ class BiGANNovelty(NoveltyEstimator):
         hidden: int = 256,
         recon_weight: float = 300.0,
         ema_decay: float = 0.9,
+        recon_loss: str = "l1+l2",
         normalize_obs: bool = True,
     ):
         super().__init__(observation_shape, normalize_obs=normalize_obs)
@@ -158,6 +176,9 @@ class BiGANNovelty(NoveltyEstimator):
             raise ValueError(f"recon_weight must be >= 0, got {recon_weight}")
         if not 0.0 <= ema_decay < 1.0:
             raise ValueError(f"ema_decay must lie in [0, 1), got {ema_decay}")
+        if recon_loss not in _RECON_LOSSES:
+            raise ValueError(f"recon_loss must be one of {sorted(_RECON_LOSSES)}, got {recon_loss!r}")
+        self.recon_loss = recon_loss
         self.alpha = float(alpha)
         self.latent_dim = int(latent_dim)
         self.recon_weight = float(recon_weight)
@@ -245,7 +266,7 @@ class BiGANNovelty(NoveltyEstimator):
             out["loss_generator"] = F.binary_cross_entropy_with_logits(d_real, zeros) + F.binary_cross_entropy_with_logits(d_fake, ones)
         if "loss_reconstruction" in terms:
             rec = self.generator(z_real)
-            out["loss_reconstruction"] = self.recon_weight * (x - rec).abs().mean()
+            out["loss_reconstruction"] = self.recon_weight * _RECON_LOSSES[self.recon_loss](x - rec)
         return TensorDict(out, batch_size=[])
 
     # ----------------------------------------------------------------- EMA
