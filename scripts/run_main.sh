@@ -1,8 +1,18 @@
 #!/usr/bin/env bash
 # Sets everything up, then runs the main job: PPO + Adventurer (BiGAN novelty) on
-# Montezuma's Revenge, 49,152 frames (~8-10 min on 2 CPU cores). Extra key=value
-# arguments override the defaults, e.g. `bash scripts/run_main.sh env=fetch_pick_and_place`.
+# MiniGrid MultiRoom-N4-S5 (one fixed layout, pixels), 278,528 frames (~10 min on
+# 2 CPU cores). It leaves curves.png (coverage, success, novelty) and maps.png (the
+# layout, visits per cell, the estimator's novelty per cell) in runs/main.
+#
+#   bash scripts/run_main.sh                 # the MiniGrid main job
+#   bash scripts/run_main.sh montezuma       # Montezuma's Revenge instead (49,152 frames)
+#   bash scripts/run_main.sh novelty=rnd     # extra key=value arguments override the defaults
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-exec .venv/bin/python recipes/ppo_adventurer.py env=montezuma novelty=bigan total_frames=49152 num_envs=8 output_dir=runs/main "$@"
+preset=(env=multiroom novelty=bigan total_frames=278528 num_envs=16 eval_every=0 output_dir=runs/main)
+if [ "${1:-}" = "montezuma" ]; then
+    shift
+    preset=(env=montezuma novelty=bigan total_frames=49152 num_envs=8 output_dir=runs/main_montezuma)
+fi
+exec .venv/bin/python recipes/ppo_adventurer.py "${preset[@]}" "$@"

@@ -1,3 +1,4 @@
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -102,3 +103,74 @@ def test_shifted_next_values_equal_the_full_pass_on_a_collector_batch():
     assert sum(calls) < 0.7 * n_full  # the "next" pass ran only where needed
     for key in ("advantage", "value_target", ("next", "state_value_ext"), ("next", "state_value_int")):
         torch.testing.assert_close(shifted[key], full[key])
+
+
+def _ppo_setup(N=2, T=16, D=5, seed=0):
+    from tensordict.nn import NormalParamExtractor, TensorDictModule
+    from torchrl.modules import ProbabilisticActor, TanhNormal
+    from torchrl.objectives import ClipPPOLoss
+
+    from torchrl_adventurer.modules import make_dual_critic
+
+    torch.manual_seed(seed)
+    critic = make_dual_critic(torch.nn.Linear(D, 2), ["observation"])
+    re_, ri, *_, done, term = _batch(N, T, seed)
+    td = TensorDict(
+        {"observation": torch.randn(N, T, D), "action": torch.rand(N, T, 1) * 2 - 1, "action_log_prob": torch.zeros(N, T),
+         "next": {"observation": torch.randn(N, T, D), "reward": re_, "intrinsic_reward": ri, "done": done, "terminated": term}},
+        [N, T],
+    )
+    net = torch.nn.Sequential(torch.nn.Linear(D, 2), NormalParamExtractor())
+    actor = ProbabilisticActor(TensorDictModule(net, ["observation"], ["loc", "scale"]), in_keys=["loc", "scale"],
+                               distribution_class=TanhNormal, return_log_prob=True)
+    return ClipPPOLoss(actor, critic, normalize_advantage=False), critic, td
+
+
+def test_clip_ppo_loss_takes_dual_gae_as_its_value_estimator():
+    # as a loss takes TorchRL's GAE: it runs the estimator on a batch that has no advantage yet
+    from torchrl.objectives.value import ValueEstimatorBase
+
+    loss, critic, td = _ppo_setup()
+    loss.value_estimator = DualGAE(critic)  # attribute assignment is filed as a submodule: ignored
+    assert not isinstance(loss.value_estimator, DualGAE)
+    est = DualGAE.for_loss(loss, beta=0.5, gamma_int=0.9).attach(loss)
+    assert isinstance(est, ValueEstimatorBase) and est.value_network is critic and loss.value_estimator is est
+    calls = []
+    est.register_forward_hook(lambda module, args, out: calls.append(out["advantage"].clone()))
+    out = loss(td.clone())
+    ref = DualGAE(critic, beta=0.5, gamma_int=0.9)(td.clone())
+    assert len(calls) == 1
+    torch.testing.assert_close(calls[0], ref["advantage"])
+    # the critic term regresses [V_ext, V_int] on DualGAE's [ext, int] targets
+    with torch.no_grad():
+        v = critic(td.select("observation").clone())["state_value"]
+    assert v.shape == ref["value_target"].shape == (2, 16, 2)
+    torch.testing.assert_close(ref["value_target"], torch.cat([ref["value_target_ext"], ref["value_target_int"]], -1))
+    assert loss.loss_critic_type == "smooth_l1"
+    expected = loss.critic_coeff * torch.nn.functional.smooth_l1_loss(v, ref["value_target"], reduction="none").mean()
+    torch.testing.assert_close(out["loss_critic"].detach(), expected)
+    with pytest.raises(TypeError, match="not a TorchRL LossModule"):
+        est.attach(torch.nn.Linear(1, 1))
+
+
+def test_set_keys_and_hyper_parameter_buffers():
+    _, critic, td = _ppo_setup(seed=1)
+    td["next", "bonus"] = td["next"].pop("intrinsic_reward")
+    est = DualGAE(critic, gamma_ext=0.97)
+    est.set_keys(intrinsic_reward="bonus", advantage="adv")
+    assert ("next", "bonus") in est.in_keys and "adv" in est.out_keys
+    out = est(td.clone())
+    assert "adv" in out.keys() and "advantage" not in out.keys()
+    assert {k: float(v) for k, v in est.state_dict().items() if k in ("gamma_ext", "gamma_int", "lmbda", "beta")} == pytest.approx(
+        {"gamma_ext": 0.97, "gamma_int": 0.99, "lmbda": 0.95, "beta": 0.3})
+    with pytest.raises(ValueError, match="gamma_int must lie in"):
+        DualGAE(critic, gamma_int=1.5)
+
+
+def test_a_flat_batch_across_envs_is_refused():
+    _, critic, td = _ppo_setup(seed=2)
+    td["collector", "traj_ids"] = torch.arange(2).unsqueeze(1).expand(2, 16).clone()
+    td["next", "done"][:, -1] = False  # env 0's last step is no episode end
+    with pytest.raises(ValueError, match=r"\[num_envs, T\] batch"):
+        DualGAE(critic)(td.reshape(-1))
+    DualGAE(critic)(td.clone())  # the [num_envs, T] layout is fine

@@ -127,3 +127,17 @@ def test_decoder_mirrors_the_trunk_at_any_size(shape):
 def test_images_below_the_trunks_minimum_raise():
     with pytest.raises(ValueError, match="too small"):
         make_estimator("bigan", (1, 17, 17))
+
+
+def test_misleading_image_inputs_get_errors_that_name_the_fix():
+    # HWC frames (gymnasium's layout) instead of CHW: name ToTensorImage, not "too small for the conv trunk"
+    with pytest.raises(ValueError, match="channels-last.*ToTensorImage"):
+        make_estimator("rnd", (210, 160, 3))
+    est = make_estimator("rnd", (3, 28, 28))
+    with pytest.raises(ValueError, match="channels-last.*ToTensorImage"):
+        est.score(torch.randint(0, 256, (2, 28, 28, 3), dtype=torch.uint8))
+    # float frames in 0-255 would score differently from the same uint8 frames
+    frames = torch.randint(0, 256, (2, 3, 28, 28), dtype=torch.uint8)
+    with pytest.raises(ValueError, match=r"must lie in \[0, 1\].*divide by 255"):
+        est.score(frames.float())
+    torch.testing.assert_close(est.score(frames), est.score(frames.float() / 255))

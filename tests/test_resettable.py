@@ -173,3 +173,15 @@ def test_reset_to_novel_state_refuses_envs_it_cannot_restore_in_process():
     env = ParallelEnv(2, lambda: make_single_env("fetch_pick_and_place"))
     with pytest.raises(ValueError, match="SerialEnv of single envs"):
         TransformedEnv(env, ResetToNovelState(NoveltyMemory(4)))
+
+
+def test_the_resettable_parts_are_exported_from_envs():
+    import importlib
+
+    import torchrl_adventurer.envs as envs
+    from torchrl_adventurer.envs import memory
+
+    snapshots = importlib.import_module("torchrl_adventurer.envs.snapshot")  # the name `snapshot` is the function now
+    assert envs.snapshot is snapshots.snapshot and envs.restore is snapshots.restore
+    assert envs.NoveltyMemory is memory.NoveltyMemory and envs.ResetToNovelState is memory.ResetToNovelState
+    assert {"snapshot", "restore", "NoveltyMemory", "ResetToNovelState"} <= set(envs.__all__)

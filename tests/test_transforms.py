@@ -125,3 +125,15 @@ def test_in_env_step_uses_current_stats_without_updating():
     td = env.rollout(4)
     norm(td)
     assert int(norm.count) == 4
+
+
+@pytest.mark.parametrize("norm", ["eq5", "rnd"])
+def test_a_normaliser_before_the_novelty_transform_names_the_order(norm):
+    from torchrl_adventurer.envs import IntrinsicReturnNorm
+
+    env = _vec_env()
+    est = make_estimator("rnd", _obs_shape(env))
+    normaliser = IntrinsicRewardNorm() if norm == "eq5" else IntrinsicReturnNorm()
+    wrong = TransformedEnv(env, Compose(normaliser, NoveltyTransform(est)))
+    with pytest.raises(KeyError, match="found no 'novelty' in the env step: put it after the NoveltyTransform"):
+        wrong.rollout(3)

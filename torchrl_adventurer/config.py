@@ -38,6 +38,10 @@ class PPOConfig:
     """steps per env per batch (batch = num_envs * rollout_steps)"""
     collector: Literal["single", "multi"] = "single"
     """``single``: one Collector; ``multi``: MultiSyncCollector with ``num_workers`` processes"""
+    vector_env: bool = True
+    """step each collector's envs in one gymnasium ``SyncVectorEnv`` (the same
+    rollouts as a ``SerialEnv``, faster; ``resettable=true`` always uses the
+    ``SerialEnv``, whose envs it restores one by one)"""
     num_workers: int = 2
     device: str = "cpu"
     """cpu or cuda (models and updates; envs stay on CPU)"""

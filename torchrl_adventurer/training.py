@@ -124,7 +124,7 @@ def warm_up_normalizer(cfg: PPOConfig, novelty: NoveltyTransform) -> int:
 
     if cfg.obs_norm_warmup == 0 or novelty.estimator.obs_norm is None:
         return 0
-    env = make_env(cfg.env, num_envs=cfg.num_envs, seed=cfg.seed + 50_000, sticky_prob=cfg.sticky_prob, max_episode_steps=cfg.max_episode_steps or None, layout_seed=cfg.layout)
+    env = make_env(cfg.env, num_envs=cfg.num_envs, seed=cfg.seed + 50_000, sticky_prob=cfg.sticky_prob, max_episode_steps=cfg.max_episode_steps or None, layout_seed=cfg.layout, vector=cfg.vector_env)
     per_batch = cfg.num_envs * min(cfg.rollout_steps, cfg.obs_norm_warmup)
     total = cfg.num_envs * cfg.obs_norm_warmup
     collector = Collector(env, RandomPolicy(env.full_action_spec), frames_per_batch=per_batch, total_frames=total, auto_register_policy_transforms=False)
@@ -146,7 +146,8 @@ def make_worker_env(cfg: PPOConfig, worker: int, num_envs: int, novelty: Novelty
 
     With ``cfg.resettable`` a ``ResetToNovelState`` follows the novelty, with a
     :class:`NoveltyMemory` whose epoch is the worker's share of one collector batch."""
-    kwargs = dict(num_envs=num_envs, seed=cfg.seed + 1000 * worker, sticky_prob=cfg.sticky_prob, max_episode_steps=cfg.max_episode_steps or None, clip_reward=cfg.clip_reward, layout_seed=cfg.layout)
+    kwargs = dict(num_envs=num_envs, seed=cfg.seed + 1000 * worker, sticky_prob=cfg.sticky_prob, max_episode_steps=cfg.max_episode_steps or None, clip_reward=cfg.clip_reward, layout_seed=cfg.layout,
+                  vector=cfg.vector_env and not cfg.resettable)
     env = make_env(cfg.env, **kwargs)
     if cfg.resettable:
         if novelty is None:

@@ -15,7 +15,7 @@ from .atari import ATARI_GAMES, make_atari_gym
 from .minigrid import MINIGRID_TASKS, make_minigrid_gym
 from .robotics import ROBOTICS_TASKS, make_robotics_gym
 
-__all__ = ["ENV_NAMES", "TaskSpec", "is_atari", "make_env", "make_single_env", "novelty_key", "task_spec"]
+__all__ = ["ENV_NAMES", "TaskSpec", "is_atari", "make_env", "make_single_env", "make_vector_env", "novelty_key", "task_spec"]
 
 ENV_NAMES = ("montezuma", "gravitar", "solaris", "fetch_pick_and_place", "hand_manipulate_block", *MINIGRID_TASKS)
 
@@ -63,24 +63,52 @@ def novelty_key(name: str) -> str:
     return task_spec(name).obs_key
 
 
+def _gym_env(name: str, *, seed: int, sticky_prob: float, max_episode_steps: int | None, layout_seed: int | None):
+    """The task's gymnasium env (before TorchRL wraps it) and its info keys' specs."""
+    family = task_spec(name).family
+    if family == "minigrid":
+        return make_minigrid_gym(name, layout_seed=layout_seed, max_episode_steps=max_episode_steps, seed=seed), {"is_success": ()}
+    if family == "atari":
+        return make_atari_gym(name, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps or 4500, seed=seed), {}
+    return make_robotics_gym(name, max_episode_steps=max_episode_steps, seed=seed), {"is_success": (), "object_position": (3,), "object_displacement": ()}
+
+
+def _wrap(gym_env, info_shapes: dict[str, tuple[int, ...]], batch: tuple[int, ...], *, discrete: bool, seed: int) -> EnvBase:
+    env = GymWrapper(gym_env, categorical_action_encoding=True) if discrete else GymWrapper(gym_env)
+    if info_shapes:
+        info = {k: Unbounded((*batch, *shape)) for k, shape in info_shapes.items()}
+        env.set_info_dict_reader(default_info_dict_reader(list(info), spec=info))
+    env.set_seed(seed)
+    return env
+
+
 def make_single_env(name: str, *, seed: int = 0, sticky_prob: float = 0.25, max_episode_steps: int | None = None, layout_seed: int | None = 1) -> EnvBase:
     """One TorchRL env (``GymWrapper``) of a task, seeded. ``layout_seed``
     (MiniGrid only): every episode on the layout of this seed; ``None``, a new
     layout each episode."""
-    family = task_spec(name).family
-    if family == "minigrid":
-        env = GymWrapper(make_minigrid_gym(name, layout_seed=layout_seed, max_episode_steps=max_episode_steps, seed=seed), categorical_action_encoding=True)
-        info = {"is_success": Unbounded(())}
-        env.set_info_dict_reader(default_info_dict_reader(list(info), spec=info))
-    elif family == "atari":
-        gym_env = make_atari_gym(name, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps or 4500, seed=seed)
-        env = GymWrapper(gym_env, categorical_action_encoding=True)
-    else:
-        env = GymWrapper(make_robotics_gym(name, max_episode_steps=max_episode_steps, seed=seed))
-        info = {"is_success": Unbounded(()), "object_position": Unbounded((3,)), "object_displacement": Unbounded(())}
-        env.set_info_dict_reader(default_info_dict_reader(list(info), spec=info))
-    env.set_seed(seed)
-    return env
+    gym_env, info = _gym_env(name, seed=seed, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed)
+    return _wrap(gym_env, info, (), discrete=task_spec(name).family != "robotics", seed=seed)
+
+
+def make_vector_env(name: str, *, num_envs: int, seed: int = 0, sticky_prob: float = 0.25, max_episode_steps: int | None = None, layout_seed: int | None = 1) -> EnvBase:
+    """``num_envs`` envs of a task (seeds ``seed .. seed + num_envs - 1``) in one
+    gymnasium ``SyncVectorEnv`` under one ``GymWrapper``.
+
+    The same envs as :func:`make_single_env` builds, stepped in one call: on
+    MiniGrid this doubled the env rate of a ``SerialEnv`` of the same envs
+    (TorchRL's per-env stepping costs more than the game). Auto-reset is off
+    (``AutoresetMode.DISABLED``), so TorchRL resets the done envs by mask, as
+    it does a ``SerialEnv``'s: the step that ends an episode returns its true
+    last observation, the reset observation comes in the next root. Rollouts
+    equal a ``SerialEnv``'s step for step (``tests/test_vector_env.py``). It has
+    no per-env handle, so :class:`~torchrl_adventurer.envs.ResetToNovelState`
+    (which restores envs one by one) needs :func:`make_env`'s ``SerialEnv``."""
+    import gymnasium as gym
+
+    made = [_gym_env(name, seed=seed + i, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed) for i in range(num_envs)]
+    fns = [functools.partial(lambda e: e, gym_env) for gym_env, _ in made]
+    vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    return _wrap(vec, made[0][1], (num_envs,), discrete=task_spec(name).family != "robotics", seed=seed)
 
 
 def make_env(
@@ -92,17 +120,25 @@ def make_env(
     max_episode_steps: int | None = None,
     clip_reward: bool = False,
     layout_seed: int | None = 1,
+    vector: bool = False,
 ) -> EnvBase:
     """``num_envs`` copies in a ``SerialEnv`` (seeds ``seed .. seed + num_envs - 1``),
     with ``episode_reward`` (RewardSum, the game score) and, with
     ``clip_reward`` on a task whose spec says ``sign_clip`` (Atari), the
     ``reward`` the agent learns from sign-clipped after it
     (TorchRL's ``SignTransform``; RND and CleanRL clip Atari rewards this way,
-    so the key's +100 weighs as much as any other event)."""
+    so the key's +100 weighs as much as any other event).
+
+    ``vector=True`` steps the envs in one ``SyncVectorEnv``
+    (:func:`make_vector_env`: the same rollouts, faster, but no per-env
+    access, so not for ``ResetToNovelState``)."""
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     fns = [functools.partial(make_single_env, name, seed=seed + i, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed) for i in range(num_envs)]
-    base = SerialEnv(num_envs, fns) if num_envs > 1 else fns[0]()
+    if vector and num_envs > 1:
+        base = make_vector_env(name, num_envs=num_envs, seed=seed, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed)
+    else:
+        base = SerialEnv(num_envs, fns) if num_envs > 1 else fns[0]()
     transforms = [RewardSum(in_keys=["reward"], out_keys=["episode_reward"])]
     if clip_reward and task_spec(name).sign_clip:
         transforms.append(SignTransform(in_keys=["reward"], out_keys=["reward"]))

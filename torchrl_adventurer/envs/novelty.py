@@ -282,7 +282,7 @@ class IntrinsicRewardNorm(_RunningNorm):
 
     # ------------------------------------------------------------ hooks
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        novelty = next_tensordict.get(self.in_keys[0])
+        novelty = _novelty_in_step(self, next_tensordict)
         self._check(novelty, next_tensordict.get(self.in_keys[1]))
         next_tensordict.set(self.out_keys[0], self.normalize(novelty))
         return next_tensordict
@@ -302,3 +302,17 @@ class IntrinsicRewardNorm(_RunningNorm):
 
     def extra_repr(self) -> str:
         return f"in_keys={self.in_keys}, out_keys={self.out_keys}, count={int(self.count)}"
+
+
+def _novelty_in_step(transform, next_tensordict: TensorDictBase) -> torch.Tensor:
+    """The novelty a normaliser reads in an env step, or an error naming the fix
+    (it sits before the transform that writes it, or that transform is missing)."""
+    key = transform.in_keys[0]
+    novelty = next_tensordict.get(key, None)
+    if novelty is None:
+        raise KeyError(
+            f"{type(transform).__name__} found no {key!r} in the env step: put it after the NoveltyTransform "
+            f"(or whatever writes {key!r}) in the env's Compose"
+        )
+    return novelty
+

@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from .novelty import _RunningNorm
+from .novelty import _novelty_in_step, _RunningNorm
 
 __all__ = ["IntrinsicReturnNorm"]
 
@@ -113,5 +113,5 @@ class IntrinsicReturnNorm(_RunningNorm):
         return tensordict
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        next_tensordict.set(self.out_keys[0], self.normalize(next_tensordict.get(self.in_keys[0])))
+        next_tensordict.set(self.out_keys[0], self.normalize(_novelty_in_step(self, next_tensordict)))
         return next_tensordict

@@ -123,6 +123,11 @@ class NoveltyEstimator(nn.Module):
             raise ValueError(
                 f"observation_shape must be (D,) for vectors or (C, H, W) for images, got {shape}"
             )
+        if len(shape) == 3 and shape[-1] in (1, 3, 4) and shape[0] > 4:
+            raise ValueError(
+                f"observation_shape {shape} looks channels-last (H, W, C); the estimators take (C, H, W) images: "
+                "put TorchRL's ToTensorImage (or a permute) before them"
+            )
         self.observation_shape = shape
         self.obs_norm = RunningObsNorm(shape) if normalize_obs else None
 
@@ -144,9 +149,12 @@ class NoveltyEstimator(nn.Module):
             raise TypeError(f"{type(self).__name__} expects a torch.Tensor, got {type(obs).__name__}")
         nd = len(self.observation_shape)
         if obs.ndim < nd or tuple(obs.shape[obs.ndim - nd:]) != self.observation_shape:
+            hint = ""
+            if nd == 3 and obs.ndim >= 3 and tuple(obs.shape[-3:]) == tuple(self.observation_shape[i] for i in (1, 2, 0)):
+                hint = ": these look channels-last (H, W, C); put TorchRL's ToTensorImage (or a permute) before the estimator"
             raise ValueError(
                 f"{type(self).__name__} expects observations of shape [..., {', '.join(map(str, self.observation_shape))}], "
-                f"got {tuple(obs.shape)}"
+                f"got {tuple(obs.shape)}{hint}"
             )
         if obs.dtype == torch.uint8:
             return
@@ -156,6 +164,12 @@ class NoveltyEstimator(nn.Module):
             )
         if not torch.isfinite(obs).all():
             raise ValueError(f"{type(self).__name__} got non-finite (NaN or Inf) observations")
+        if self.is_image and obs.numel() and float(obs.amax()) > 1.0 + 1e-3:
+            # the same frames would score differently from their uint8 originals (scaled by 255)
+            raise ValueError(
+                f"{type(self).__name__} got float images with values up to {float(obs.amax()):.4g}: float images must lie in "
+                "[0, 1] (uint8 frames are scaled by 255 here); pass uint8 frames or divide by 255 (TorchRL's ToTensorImage does)"
+            )
 
     def preprocess(self, obs: torch.Tensor, *, normalize: bool = True) -> torch.Tensor:
         """Validate, scale uint8 to [0, 1], flatten batch dims, normalise."""

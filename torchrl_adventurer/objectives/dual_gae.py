@@ -6,10 +6,12 @@ two-critic design of RND, Burda et al. 2018).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
+from torchrl.objectives.value import ValueEstimatorBase
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 __all__ = ["dual_gae", "DualGAE"]
@@ -59,20 +61,39 @@ def dual_gae(
     }
 
 
-class DualGAE(TensorDictModuleBase):
-    """Keyed two-stream GAE module; writes what ``ClipPPOLoss`` consumes.
+class DualGAE(ValueEstimatorBase):
+    """Two-stream GAE as a TorchRL value estimator (:class:`~torchrl.objectives.value.ValueEstimatorBase`).
 
     Runs ``value_network`` (a module writing ``state_value_ext`` and
     ``state_value_int``) on the batch and on its ``"next"`` entries without
     gradients, then :func:`dual_gae` over the time dimension (the last batch
     dimension, as a TorchRL collector lays a batch out: ``[num_envs, T]``).
 
-    Writes ``advantage`` (A_e + beta * A_i, which ``ClipPPOLoss`` takes as is and
-    then skips its own estimator), ``advantage_ext``, ``advantage_int``,
-    ``value_target_ext``, ``value_target_int`` and ``value_target`` (the two
-    targets concatenated on the last dim, ``[..., 2]``, matching a critic that
-    writes ``state_value`` = ``[ext, int]``, so ``ClipPPOLoss``'s critic loss
-    covers both heads).
+    Writes ``advantage`` (A_e + beta * A_i), ``advantage_ext``,
+    ``advantage_int``, ``value_target_ext``, ``value_target_int`` and
+    ``value_target``: the two targets concatenated on the last dim,
+    ``[..., 2] = [ext, int]``. That is the contract with a dual value head:
+    a critic whose ``state_value`` is ``[V_ext, V_int]`` (as
+    :func:`~torchrl_adventurer.models.make_models` builds it) regresses both
+    heads on it in ``ClipPPOLoss``'s critic loss (``tests/test_dual_gae.py``).
+
+    Two ways to use it with ``ClipPPOLoss``, as with TorchRL's ``GAE``: call
+    it on the collected ``[num_envs, T]`` batch before splitting it into
+    minibatches (the loss then finds ``advantage`` and skips its own
+    estimator; the recipe does this), or make it the loss's estimator with
+    ``DualGAE.for_loss(loss, ...).attach(loss)`` (the loss's critic and keys),
+    which the loss runs on any batch that has no ``advantage`` yet. Plain
+    ``loss.value_estimator = DualGAE(...)`` does not work, for TorchRL's
+    ``GAE`` either: ``nn.Module.__setattr__`` files a module value as a
+    submodule and never reaches the loss's ``value_estimator`` setter, so
+    the loss keeps its default GAE (torchrl 0.15). A minibatch has no time
+    dimension, so give the estimator whole trajectories. A flat ``[N * T]`` batch whose ``("collector",
+    "traj_ids")`` change without an episode end is refused (its steps from
+    different envs would be chained into one trajectory).
+
+    Keys are set with :meth:`set_keys` (TorchRL's convention; the keys it
+    accepts are :class:`DualGAE._AcceptedKeys`). The hyper-parameters are
+    buffers, so they follow ``.to()`` and ``state_dict()``.
 
     Args:
         value_network: module writing the two value keys (``None``: the values
@@ -103,10 +124,9 @@ class DualGAE(TensorDictModuleBase):
             ``"next"`` state of a step that did not end an episode is the state
             of the following step); checked against ``shifted=False`` in the
             tests. Default: False.
-        reward_key, intrinsic_reward_key, done_key, terminated_key,
-        value_ext_key, value_int_key: the keys read (defaults: ``reward``,
-            ``intrinsic_reward``, ``done``, ``terminated``, ``state_value_ext``,
-            ``state_value_int``).
+        gamma: the discount a loss hands every estimator it builds
+            (``dispatch_value_estimator``); taken as ``gamma_ext`` when that is
+            not given.
 
     Examples:
         >>> import torch
@@ -121,82 +141,152 @@ class DualGAE(TensorDictModuleBase):
         tensor([1.8750, 1.7500, 1.5000, 1.0000])
     """
 
+    @dataclass
+    class _AcceptedKeys(ValueEstimatorBase._AcceptedKeys):
+        """The keys DualGAE reads and writes, set with :meth:`DualGAE.set_keys`.
+
+        Beside TorchRL's (``advantage``, ``value_target``, ``reward``,
+        ``done``, ``terminated``, ...): ``intrinsic_reward`` (read under
+        ``"next"``), ``value_ext`` / ``value_int`` (the two heads' values),
+        and the per-stream outputs ``advantage_ext``, ``advantage_int``,
+        ``value_target_ext``, ``value_target_int``.
+        """
+
+        intrinsic_reward: NestedKey = "intrinsic_reward"
+        value_ext: NestedKey = "state_value_ext"
+        value_int: NestedKey = "state_value_int"
+        advantage_ext: NestedKey = "advantage_ext"
+        advantage_int: NestedKey = "advantage_int"
+        value_target_ext: NestedKey = "value_target_ext"
+        value_target_int: NestedKey = "value_target_int"
+
+    default_keys = _AcceptedKeys
+
     def __init__(
         self,
-        value_network: torch.nn.Module | None,
+        value_network: torch.nn.Module | None = None,
         *,
-        gamma_ext: float = 0.999,
+        gamma_ext: float | None = None,
         gamma_int: float = 0.99,
         lmbda: float = 0.95,
         beta: float = 0.3,
         episodic_intrinsic: bool = False,
         shifted: bool = False,
-        reward_key: NestedKey = "reward",
-        intrinsic_reward_key: NestedKey = "intrinsic_reward",
-        done_key: NestedKey = "done",
-        terminated_key: NestedKey = "terminated",
-        value_ext_key: NestedKey = "state_value_ext",
-        value_int_key: NestedKey = "state_value_int",
+        gamma: float | None = None,
+        device: torch.device | None = None,
     ):
-        super().__init__()
+        gamma_ext = (0.999 if gamma is None else float(gamma)) if gamma_ext is None else gamma_ext
         for name, g in (("gamma_ext", gamma_ext), ("gamma_int", gamma_int), ("lmbda", lmbda)):
-            if not 0.0 <= g <= 1.0:
+            if not 0.0 <= float(g) <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1], got {g}")
-        if beta < 0:
+        if float(beta) < 0:
             raise ValueError(f"beta must be >= 0, got {beta}")
-        self.value_network = value_network
-        self.gamma_ext, self.gamma_int, self.lmbda, self.beta = gamma_ext, gamma_int, lmbda, beta
-        self.episodic_intrinsic = episodic_intrinsic
-        self.shifted = shifted
-        self.reward_key, self.intrinsic_reward_key = reward_key, intrinsic_reward_key
-        self.done_key, self.terminated_key = done_key, terminated_key
-        self.value_ext_key, self.value_int_key = value_ext_key, value_int_key
-        self.in_keys = [value_ext_key, value_int_key] + [("next", k) for k in (reward_key, intrinsic_reward_key, done_key, terminated_key)]
-        self.out_keys = ["advantage", "advantage_ext", "advantage_int", "value_target_ext", "value_target_int", "value_target"]
+        super().__init__(value_network=value_network, device=device)
+        self.shifted_values = bool(shifted)
+        self.episodic_intrinsic = bool(episodic_intrinsic)
+        for name, v in (("gamma_ext", gamma_ext), ("gamma_int", gamma_int), ("lmbda", lmbda), ("beta", beta)):
+            self.register_buffer(name, torch.tensor(float(v), device=self._device))
+
+    @classmethod
+    def for_loss(cls, loss_module, **hyperparams) -> DualGAE:
+        """A DualGAE for ``loss_module`` (TorchRL's hook for building a
+        loss's estimator): its critic as the value network, its
+        ``advantage`` / ``value_target`` / ``reward`` / ``done`` /
+        ``terminated`` keys; set it with ``loss_module.value_estimator = ...``."""
+        est = super().for_loss(loss_module, **hyperparams)
+        keys = loss_module.tensor_keys
+        est.set_keys(**{k: getattr(keys, k) for k in ("advantage", "value_target", "reward", "done", "terminated") if hasattr(keys, k)})
+        return est
+
+    def attach(self, loss_module) -> DualGAE:
+        """Make this the value estimator of ``loss_module`` (through the loss's
+        own ``value_estimator`` setter, which attribute assignment bypasses;
+        see the class docstring). Returns ``self``."""
+        prop = getattr(type(loss_module), "value_estimator", None)
+        if not isinstance(prop, property) or prop.fset is None:
+            raise TypeError(f"{type(loss_module).__name__} has no value_estimator setter: it is not a TorchRL LossModule")
+        prop.fset(loss_module, self)
+        return self
+
+    @property
+    def in_keys(self):
+        k = self.tensor_keys
+        keys = [k.value_ext, k.value_int] + [("next", key) for key in (k.reward, k.intrinsic_reward, k.done, k.terminated)]
+        if self.value_network is not None:
+            keys += list(self.value_network.in_keys)
+        return keys
+
+    @property
+    def out_keys(self):
+        k = self.tensor_keys
+        return [k.advantage, k.advantage_ext, k.advantage_int, k.value_target_ext, k.value_target_int, k.value_target]
 
     def _next_values_shifted(self, tensordict: TensorDictBase) -> None:
+        k = self.tensor_keys
         nxt = tensordict.get("next")
         time_dim = tensordict.ndim - 1
-        ended = nxt.get(self.done_key).reshape(tensordict.shape).clone()
+        ended = nxt.get(k.done).reshape(tensordict.shape).clone()
         ended.select(time_dim, -1).fill_(True)  # the last step has no following step
         fresh = self.value_network(nxt.select(*self.value_network.in_keys)[ended])
-        for key in (self.value_ext_key, self.value_int_key):
+        for key in (k.value_ext, k.value_int):
             v = tensordict.get(key).roll(-1, dims=time_dim)
             v[ended] = fresh.get(key)
             nxt.set(key, v)
 
-    @torch.no_grad()
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _check_layout(self, tensordict: TensorDictBase) -> None:
         if tensordict.ndim < 1:
             raise ValueError("DualGAE needs a batch with a time dimension (the last batch dim)")
+        traj = tensordict.get(("collector", "traj_ids"), None)
+        if tensordict.ndim == 1 and traj is not None and traj.numel() > 1:
+            done = tensordict.get(("next", self.tensor_keys.done)).reshape(-1)[:-1]
+            jumps = (traj[1:] != traj[:-1]) & ~done
+            if bool(jumps.any()):
+                raise ValueError(
+                    "DualGAE got a flat batch whose trajectories change without an episode end "
+                    f"(at {int(jumps.sum())} steps): it would chain steps of different envs. "
+                    "Give it the collector's [num_envs, T] batch, before reshape(-1)."
+                )
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase, *, params: TensorDictBase | None = None, target_params: TensorDictBase | None = None) -> TensorDictBase:
+        """Write the advantages and value targets into ``tensordict`` (see the class docstring).
+
+        ``params`` / ``target_params`` (functional critics, passed by TorchRL
+        losses) are not used: the value network runs with its own weights."""
+        self._check_layout(tensordict)
+        k = self.tensor_keys
         if self.value_network is not None:
             self.value_network(tensordict)
-            if self.shifted:
+            if self.shifted_values:
                 self._next_values_shifted(tensordict)
             else:
                 self.value_network(tensordict.get("next"))
         nxt = tensordict.get("next")
-        missing = [k for k in (self.value_ext_key, self.value_int_key) if k not in tensordict.keys(True) or k not in nxt.keys(True)]
-        missing += [("next", k) for k in (self.reward_key, self.intrinsic_reward_key, self.done_key, self.terminated_key) if k not in nxt.keys(True)]
+        missing = [key for key in (k.value_ext, k.value_int) if key not in tensordict.keys(True) or key not in nxt.keys(True)]
+        missing += [("next", key) for key in (k.reward, k.intrinsic_reward, k.done, k.terminated) if key not in nxt.keys(True)]
         if missing:
             raise KeyError(f"DualGAE: missing keys {missing} in the batch")
         out = dual_gae(
-            nxt.get(self.reward_key).float(),
-            nxt.get(self.intrinsic_reward_key).float(),
-            tensordict.get(self.value_ext_key),
-            nxt.get(self.value_ext_key),
-            tensordict.get(self.value_int_key),
-            nxt.get(self.value_int_key),
-            nxt.get(self.done_key),
-            nxt.get(self.terminated_key),
-            gamma_ext=self.gamma_ext,
-            gamma_int=self.gamma_int,
-            lmbda=self.lmbda,
-            beta=self.beta,
+            nxt.get(k.reward).float(),
+            nxt.get(k.intrinsic_reward).float(),
+            tensordict.get(k.value_ext),
+            nxt.get(k.value_ext),
+            tensordict.get(k.value_int),
+            nxt.get(k.value_int),
+            nxt.get(k.done),
+            nxt.get(k.terminated),
+            gamma_ext=float(self.gamma_ext),
+            gamma_int=float(self.gamma_int),
+            lmbda=float(self.lmbda),
+            beta=float(self.beta),
             episodic_intrinsic=self.episodic_intrinsic,
             time_dim=tensordict.ndim - 1,
         )
-        for k, v in out.items():
-            tensordict.set(k, v)
-        tensordict.set("value_target", torch.cat([out["value_target_ext"], out["value_target_int"]], dim=-1))
+        for name in ("advantage", "advantage_ext", "advantage_int", "value_target_ext", "value_target_int"):
+            tensordict.set(getattr(k, name), out[name])
+        tensordict.set(k.value_target, torch.cat([out["value_target_ext"], out["value_target_int"]], dim=-1))
         return tensordict
+
+    def value_estimate(self, tensordict: TensorDictBase, **kwargs) -> torch.Tensor:
+        """The ``[ext, int]`` value targets of ``tensordict`` (``[..., 2]``)."""
+        return self.forward(tensordict).get(self.tensor_keys.value_target)
