@@ -19,7 +19,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.record.loggers import get_logger
 
 from torchrl_adventurer.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from torchrl_adventurer.config import parse_overrides
+from torchrl_adventurer.config import parse_cli, parse_overrides
 from torchrl_adventurer.envs import IntrinsicReturnNorm, IntrinsicRewardNorm
 from torchrl_adventurer.envs.factory import make_env, make_single_env, task_spec
 from torchrl_adventurer.models import make_models
@@ -42,7 +42,7 @@ def _explained_variance(pred: torch.Tensor, target: torch.Tensor) -> float:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    cfg = parse_overrides(sys.argv[1:] if argv is None else argv)
+    cfg = parse_cli(sys.argv[1:]) if argv is None else parse_overrides(argv)
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)

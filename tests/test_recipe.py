@@ -137,3 +137,22 @@ def test_resettable_recipe_starts_episodes_from_memory(env, collector, tmp_path)
     assert fractions[0] == 0.0  # first epoch: plain resets
     assert max(fractions[1:]) > 0.5  # later epochs: episodes start from the memory
     assert (out / "csv" / "scalars" / "novelty" / "memory_max.csv").is_file()
+
+
+def test_recipe_command_line_help_and_bad_keys():
+    import dataclasses
+    import subprocess
+    import sys
+
+    from torchrl_adventurer.config import PPOConfig
+
+    script = [sys.executable, "recipes/ppo_adventurer.py"]
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([*script, "--help"], cwd=root, capture_output=True, text=True)
+    assert out.returncode == 0
+    listed = {line.split("=", 1)[0].strip() for line in out.stdout.splitlines()[1:]}
+    assert listed == {f.name for f in dataclasses.fields(PPOConfig)}
+    assert "  policy='ppo'  (ppo | random)  ``random``: a uniform-random policy" in out.stdout  # default, type and doc
+    bad = subprocess.run([*script, "evn=montezuma"], cwd=root, capture_output=True, text=True)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert bad.stderr.strip().splitlines() == [bad.stderr.strip()] and "unknown config key 'evn'" in bad.stderr

@@ -209,3 +209,42 @@ def parse_overrides(args: list[str], base: PPOConfig | None = None) -> PPOConfig
         except (ValueError, json.JSONDecodeError) as e:
             raise ValueError(f"bad value for {key}: {e}") from None
     return PPOConfig(**values)
+
+
+def config_help() -> str:
+    """Every config key with its type, default and doc (the attribute
+    docstrings of :class:`PPOConfig`), one key a line, for ``--help``."""
+    import ast
+    import inspect
+    import textwrap
+
+    docs: dict[str, str] = {}
+    body = ast.parse(textwrap.dedent(inspect.getsource(PPOConfig))).body[0].body
+    for node, nxt in zip(body, body[1:] + [None]):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(getattr(nxt, "value", None), ast.Constant):
+            docs[node.target.id] = " ".join(str(nxt.value.value).split())
+    hints = typing.get_type_hints(PPOConfig)
+    default = PPOConfig()
+    lines = ["key=value overrides of torchrl_adventurer.config.PPOConfig:"]
+    for f in dataclasses.fields(PPOConfig):
+        tp = hints[f.name]
+        kind = " | ".join(map(str, typing.get_args(tp))) if typing.get_origin(tp) is Literal else getattr(tp, "__name__", str(tp))
+        lines.append(f"  {f.name}={getattr(default, f.name)!r}  ({kind})" + (f"  {docs[f.name]}" if f.name in docs else ""))
+    return "\n".join(lines)
+
+
+def parse_cli(argv: list[str]) -> PPOConfig:
+    """The command line of a recipe: ``--help`` / ``-h`` / ``help`` print
+    :func:`config_help` and exit 0; a bad key or value prints one line and
+    exits with status 2 (argparse's convention), not a traceback."""
+    import sys
+
+    if any(a in ("--help", "-h", "help") for a in argv):
+        print(config_help())
+        raise SystemExit(0)
+    try:
+        return parse_overrides(argv)
+    except ValueError as e:
+        print(f"error: {e} (see --help)", file=sys.stderr)
+        raise SystemExit(2) from None
+
