@@ -136,6 +136,10 @@ def test_misleading_image_inputs_get_errors_that_name_the_fix():
     est = make_estimator("rnd", (3, 28, 28))
     with pytest.raises(ValueError, match="channels-last.*ToTensorImage"):
         est.score(torch.randint(0, 256, (2, 28, 28, 3), dtype=torch.uint8))
+    # a frame stack given to a one-frame estimator (the trainer included)
+    stack = torch.randint(0, 256, (2, 4, 84, 84), dtype=torch.uint8)
+    with pytest.raises(ValueError, match=r"stack of 4 frames .* obs\[\.\.\., -1:, :, :\]"):
+        NoveltyTrainer(make_estimator("rnd", (1, 84, 84))).step(stack)
     # float frames in 0-255 would score differently from the same uint8 frames
     frames = torch.randint(0, 256, (2, 3, 28, 28), dtype=torch.uint8)
     with pytest.raises(ValueError, match=r"must lie in \[0, 1\].*divide by 255"):

@@ -152,6 +152,10 @@ class NoveltyEstimator(nn.Module):
             hint = ""
             if nd == 3 and obs.ndim >= 3 and tuple(obs.shape[-3:]) == tuple(self.observation_shape[i] for i in (1, 2, 0)):
                 hint = ": these look channels-last (H, W, C); put TorchRL's ToTensorImage (or a permute) before the estimator"
+            elif nd == 3 and obs.ndim >= 3 and tuple(obs.shape[-2:]) == self.observation_shape[1:] and obs.shape[-3] > self.observation_shape[0]:
+                c = self.observation_shape[0]
+                hint = (f": a stack of {obs.shape[-3]} frames where the estimator takes {c}; give it the newest, "
+                        f"obs[..., -{c}:, :, :] (NoveltyTransform(last_frames={c}).input_of does this)")
             raise ValueError(
                 f"{type(self).__name__} expects observations of shape [..., {', '.join(map(str, self.observation_shape))}], "
                 f"got {tuple(obs.shape)}{hint}"
