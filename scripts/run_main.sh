@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Sets everything up, then runs the main job: PPO + Adventurer (BiGAN novelty) on
-# MiniGrid MultiRoom-N4-S5 (one fixed layout, pixels), 278,528 frames (~10 min on
+# MiniGrid MultiRoom-N4-S5 (one fixed layout, pixels), 278,528 frames (6 min 39 s on
 # 2 CPU cores). It leaves curves.png (coverage, success, novelty) and maps.png (the
 # layout, visits per cell, the estimator's novelty per cell) in runs/main.
 #
