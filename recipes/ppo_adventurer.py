@@ -143,6 +143,8 @@ def main(argv: list[str] | None = None) -> Path:
     for batch in collector:
         t_batch = time.perf_counter()
         batch = batch.to(cfg.device)
+        if batch.ndim == 1:  # one env per worker: the workers' [T] rollouts come concatenated; GAE needs [num_envs, T]
+            batch = batch.reshape(cfg.num_envs, -1)
         logs: dict[str, float] = metrics(batch)
         if iteration == 0 and warmup:
             logs["time/warmup_frames"] = float(warmup)
