@@ -12,7 +12,7 @@ from torchrl.envs import Compose, SignTransform, TransformedEnv
 from torchrl_adventurer.config import parse_overrides
 from torchrl_adventurer.envs import IntrinsicReturnNorm, IntrinsicRewardNorm, NoveltyTransform
 from torchrl_adventurer.envs.factory import make_env, make_single_env
-from torchrl_adventurer.envs.memory import NoveltyMemory, ResetToNovelState
+from torchrl_adventurer.envs.memory import EnvSnapshot, NoveltyMemory, ResetToNovelState
 from torchrl_adventurer.novelty import NoveltyEstimator, NoveltyTrainer, make_estimator
 from torchrl_adventurer.training import make_novelty, warm_up_normalizer
 
@@ -185,7 +185,7 @@ def test_memory_leaves_out_states_just_before_a_life_is_lost(delay):
     values = [0.0] + [t + (1000.0 if near[t] else 0.0) for t in range(len(actions))]
     mem = NoveltyMemory(16)
     reset = ResetToNovelState(mem, admit_delay=delay)
-    env = TransformedEnv(make_single_env("montezuma", seed=5, sticky_prob=0.0), Compose(NoveltyTransform(_Scripted(values), in_keys=["pixels"], last_frames=1), reset))
+    env = TransformedEnv(make_single_env("montezuma", seed=5, sticky_prob=0.0), Compose(EnvSnapshot(), NoveltyTransform(_Scripted(values), in_keys=["pixels"], last_frames=1), reset))
     td = env.reset()
     for a in actions:
         td["action"] = torch.tensor(a)

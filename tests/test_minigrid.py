@@ -81,19 +81,19 @@ def test_snapshot_restore_replays_exactly():
     assert all(torch.equal(x, y) for x, y in zip(a, b))
 
 
-def test_serial_env_of_minigrid_runs_the_resettable_memory():
+def test_vector_env_of_minigrid_runs_the_resettable_memory():
     from torchrl.envs import Compose
 
     from torchrl_adventurer.envs import NoveltyTransform
     from torchrl_adventurer.envs.memory import NoveltyMemory, ResetToNovelState
     from torchrl_adventurer.novelty import make_estimator
 
-    env = make_env("multiroom", num_envs=2)
+    env = make_env("multiroom", num_envs=2, snapshots=True, vector=True)
     est = make_estimator("rnd", (3, 28, 28), latent_dim=8, hidden=8, channels=(8, 8, 8))
     env.append_transform(Compose(NoveltyTransform(est, in_keys=["pixels"]), ResetToNovelState(NoveltyMemory(8, epoch_length=100))))
     td = env.rollout(400, break_when_any_done=False)
     assert td["next", "reset_from_memory"].any()  # MultiRoom's 120-step cap: episodes restart from memory
-    assert isinstance(env.base_env, SerialEnv)
+    assert env.batch_size == (2,) and not isinstance(env.base_env, SerialEnv)  # one SyncVectorEnv, restored per sub-env
 
 
 def test_visit_and_novelty_maps(tmp_path):

@@ -4,13 +4,13 @@ import random
 
 import pytest
 import torch
-from torchrl.envs import Compose, GymEnv, TransformedEnv
+from torchrl.envs import Compose, GymEnv, RewardSum, TransformedEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-from torchrl_adventurer.envs import NoveltyTransform
-from torchrl_adventurer.envs.factory import make_single_env
+from torchrl_adventurer.envs import EnvSnapshot, NoveltyTransform
+from torchrl_adventurer.envs.factory import make_env, make_single_env
 from torchrl_adventurer.envs.memory import NoveltyMemory, ResetToNovelState
-from torchrl_adventurer.envs.snapshot import SnapshotError, restore, snapshot
+from torchrl_adventurer.envs.snapshot import SnapshotError, decode_state, restore, snapshot
 from torchrl_adventurer.novelty import make_estimator
 
 
@@ -37,7 +37,7 @@ def test_restore_then_replay_is_exactly_deterministic(name, key):
     td = env.reset()
     _play(env, td, warmup, key)  # any state: the end of a warm-up
     state = snapshot(env)
-    here = env._env.restore(state)  # the observation at the snapshot
+    here = restore(env, state)  # the observation at the snapshot
     actions = [sample() for _ in range(25)]
     td0 = restore(env, state)
     first_obs, first_rew = _play(env, td0.clone(), actions, key)
@@ -48,7 +48,7 @@ def test_restore_then_replay_is_exactly_deterministic(name, key):
     again_obs, again_rew = _play(env, td1, actions, key)
     assert first_rew == again_rew
     assert all(torch.equal(a, b) for a, b in zip(first_obs, again_obs))
-    assert here is not None
+    assert torch.equal(here[key], td0[key])
 
 
 def test_snapshot_refused_by_another_env_and_unsupported_envs_fail_early():
@@ -63,9 +63,13 @@ def test_snapshot_refused_by_another_env_and_unsupported_envs_fail_early():
     plain = GymEnv("Pendulum-v1")
     with pytest.raises(SnapshotError, match="cannot snapshot"):
         snapshot(plain)
-    est = make_estimator("bigan", (3,), hidden=16, latent_dim=4)
     with pytest.raises(SnapshotError, match="cannot snapshot"):
-        TransformedEnv(plain, Compose(NoveltyTransform(est), ResetToNovelState(NoveltyMemory(4)))).observation_spec
+        TransformedEnv(plain, EnvSnapshot()).observation_spec
+    est = make_estimator("bigan", (3,), hidden=16, latent_dim=4)
+    with pytest.raises(SnapshotError, match="put EnvSnapshot\\(\\) first"):
+        TransformedEnv(GymEnv("Pendulum-v1"), Compose(NoveltyTransform(est), ResetToNovelState(NoveltyMemory(4)))).observation_spec
+    with pytest.raises(ValueError, match="EnvSnapshot must come first"):
+        TransformedEnv(make_single_env("fetch_pick_and_place"), Compose(RewardSum(), EnvSnapshot())).observation_spec
 
 
 def test_memory_keeps_the_true_top_k_and_rotates():
@@ -93,14 +97,14 @@ def test_from_epoch_one_resets_start_from_memory_states():
     env = make_single_env("fetch_pick_and_place", seed=0)
     est = make_estimator("bigan", tuple(env.observation_spec["observation"].shape), hidden=16, latent_dim=4)
     mem = NoveltyMemory(5, epoch_length=60, seed=0)
-    env = TransformedEnv(env, Compose(NoveltyTransform(est), ResetToNovelState(mem)))
+    env = TransformedEnv(env, Compose(EnvSnapshot(), NoveltyTransform(est), ResetToNovelState(mem)))
     check_env_specs(env)  # (its rollout also feeds the memory)
-    mem.rotate()
-    mem._previous = []  # start clean: first epoch
+    mem.rotate(), mem.rotate()  # start clean: first epoch
     epoch0 = env.rollout(60, break_when_any_done=False)
     assert not epoch0["reset_from_memory"].any()  # plain resets in the first epoch
+    assert "env_state" not in epoch0.keys(True) and ("next", "env_state") not in epoch0.keys(True)  # not stored
     assert mem.previous_size == 5  # rotated after 60 steps
-    kept_obs = [restore(env, s)["observation"] for _, s in mem.previous_items()]
+    kept_obs = [restore(make_single_env("fetch_pick_and_place"), decode_state(s))["observation"] for _, s in mem.previous_items()]
     for _ in range(3):
         td = env.reset()
         assert td["reset_from_memory"].all()
@@ -108,22 +112,19 @@ def test_from_epoch_one_resets_start_from_memory_states():
 
 
 def test_serial_env_scores_in_one_batch_and_restores_only_the_envs_being_reset():
-    from torchrl_adventurer.envs.factory import make_env
-
-    env = make_env("fetch_pick_and_place", num_envs=2, seed=0)
+    env = make_env("fetch_pick_and_place", num_envs=2, seed=0, snapshots=True)
     est = make_estimator("bigan", tuple(env.observation_spec["observation"].shape[-1:]), hidden=16, latent_dim=4)
     calls = []
     est.register_forward_pre_hook(lambda *_: calls.append(1))
     mem = NoveltyMemory(4, epoch_length=2 * 30, seed=0)
     env.append_transform(Compose(NoveltyTransform(est), ResetToNovelState(mem)))
     check_env_specs(env)
-    mem.rotate()
-    mem._previous = []  # start clean: first epoch
+    mem.rotate(), mem.rotate()  # start clean: first epoch
     calls.clear()
     first = env.rollout(30, break_when_any_done=False)
     assert len(calls) <= 31  # one scoring call per step for both envs (plus the reset)
     assert not first["next", "reset_from_memory"].any() and mem.previous_size == 4
-    kept = [restore(make_single_env("fetch_pick_and_place"), s)["observation"] for _, s in mem.previous_items()]
+    kept = [restore(make_single_env("fetch_pick_and_place"), decode_state(s))["observation"] for _, s in mem.previous_items()]
 
     td = env.reset()
     assert td["reset_from_memory"].all()
@@ -134,11 +135,12 @@ def test_serial_env_scores_in_one_batch_and_restores_only_the_envs_being_reset()
     state0 = td["next", "observation"][0].clone()
     partial = td["next"].clone()
     partial["_reset"] = torch.tensor([[False], [True]])
-    mem._previous = mem._previous[:1]  # the only state env 1 can get
+    only = mem.previous_items()[0]
+    mem.rotate(), mem.add(*only), mem.rotate()  # the only state env 1 can get
     out = env.reset(partial)
     torch.testing.assert_close(out["observation"][0], state0)
     torch.testing.assert_close(out["observation"][1], kept[0])
-    torch.testing.assert_close(out["novelty"][1, 0], torch.tensor(mem.previous_items()[0][0]))
+    torch.testing.assert_close(out["novelty"][1, 0], torch.tensor(only[0]))
     assert out["reset_from_memory"].all()
     env.close()
 
@@ -167,12 +169,84 @@ def test_restore_as_new_episode_restarts_the_step_cap(name):
     assert steps_to_truncation() == 50  # a full episode from the restored state
 
 
-def test_reset_to_novel_state_refuses_envs_it_cannot_restore_in_process():
-    from torchrl.envs import ParallelEnv
+def _fetch_with_snapshots():
+    return TransformedEnv(make_single_env("fetch_pick_and_place"), EnvSnapshot())
 
-    env = ParallelEnv(2, lambda: make_single_env("fetch_pick_and_place"))
-    with pytest.raises(ValueError, match="SerialEnv of single envs"):
-        TransformedEnv(env, ResetToNovelState(NoveltyMemory(4)))
+
+def _restores_through_the_transforms_before_it(env, make_raw, key, transform):
+    """Fill a memory, then check that restored resets show the stored states
+    as the transforms between EnvSnapshot and ResetToNovelState make them."""
+    mem = NoveltyMemory(3, epoch_length=int(env.batch_size.numel()) * 20, seed=0)
+    est = make_estimator("rnd", tuple(env.observation_spec[key].shape[-1:]), hidden=8, latent_dim=4)
+    env.append_transform(Compose(NoveltyTransform(est, in_keys=[key]), ResetToNovelState(mem, admit_delay=2)))
+    check_env_specs(env)
+    mem.rotate(), mem.rotate()
+    env.rollout(20, break_when_any_done=False)
+    assert mem.previous_size == 3
+    kept = [transform(restore(make_raw(), decode_state(s))[key]) for _, s in mem.previous_items()]
+    td = env.reset()
+    assert td["reset_from_memory"].all()
+    for obs in td[key].reshape(-1, td[key].shape[-1]):
+        assert any(torch.allclose(obs, k) for k in kept)
+
+
+def test_reset_to_novel_state_on_a_parallel_env_reapplies_the_transforms_before_it():
+    from torchrl.envs import ObservationNorm, ParallelEnv
+
+    norm = dict(loc=torch.tensor(1.0), scale=torch.tensor(2.0), in_keys=["observation"])
+    env = TransformedEnv(ParallelEnv(2, _fetch_with_snapshots), ObservationNorm(**norm))
+    try:
+        _restores_through_the_transforms_before_it(env, lambda: make_single_env("fetch_pick_and_place"), "observation", lambda o: o * 2.0 + 1.0)  # ObservationNorm: obs * scale + loc
+    finally:
+        env.close()
+
+
+def test_reset_to_novel_state_on_a_plain_ale_gym_env_with_torchrl_frame_transforms():
+    from torchrl.envs import ToTensorImage
+
+    def plain():
+        return GymEnv("ALE/MontezumaRevenge-v5")
+
+    env = TransformedEnv(plain(), Compose(EnvSnapshot(), ToTensorImage(in_keys=["pixels"])))
+    snap = snapshot(env)  # the functions work on a plain GymEnv too
+    assert torch.equal(restore(env, snap)["pixels"], torch.as_tensor(snap["inner"]["screen"]))
+    flat = lambda o: o.permute(2, 0, 1).float().div(255).reshape(-1)  # what ToTensorImage makes of a raw screen
+    mem = NoveltyMemory(3, epoch_length=20, seed=0)
+    est = make_estimator("rnd", (3, 210, 160), hidden=8, latent_dim=4, channels=(8, 8, 8))
+    env.append_transform(Compose(NoveltyTransform(est, in_keys=["pixels"]), ResetToNovelState(mem, admit_delay=2)))
+    check_env_specs(env)
+    mem.rotate(), mem.rotate()
+    env.rollout(20, break_when_any_done=False)
+    kept = [flat(restore(plain(), decode_state(s))["pixels"]) for _, s in mem.previous_items()]
+    td = env.reset()
+    assert td["reset_from_memory"].all() and td["pixels"].dtype == torch.float32 and td["pixels"].max() <= 1.0
+    assert any(torch.equal(td["pixels"].reshape(-1), k) for k in kept)
+
+
+def test_private_reaches_are_pinned_to_the_versions_they_were_written_for():
+    """snapshot.py is the one adapter over TorchRL's and gymnasium's internals
+    (GymWrapper._env, TimeLimit._elapsed_steps, MujocoRobotEnv._get_obs): when
+    a version moves, re-check those reaches and bump WRITTEN_FOR."""
+    import importlib.metadata as md
+
+    from torchrl_adventurer.envs.snapshot import WRITTEN_FOR
+
+    dist = {"torchrl": "torchrl", "gymnasium": "gymnasium", "ale_py": "ale-py", "gymnasium_robotics": "gymnasium-robotics", "minigrid": "minigrid"}
+    for name, written in WRITTEN_FOR.items():
+        installed = md.version(dist[name])
+        assert installed.startswith(written + "."), f"{name} {installed}: snapshot.py's private reaches were written for {written}.x"
+    env = make_single_env("fetch_pick_and_place")
+    env.reset()
+    from torchrl_adventurer.envs.snapshot import elapsed_steps, gym_env_of, robot_obs
+
+    import gymnasium as gym
+
+    g = gym_env_of(env)
+    assert isinstance(g, gym.Env)
+    tl = g
+    while not isinstance(tl, gym.wrappers.TimeLimit):
+        tl = tl.env
+    assert elapsed_steps(tl) == 0 and set(robot_obs(g.unwrapped)) == {"observation", "achieved_goal", "desired_goal"}
 
 
 def test_the_resettable_parts_are_exported_from_envs():
@@ -184,4 +258,4 @@ def test_the_resettable_parts_are_exported_from_envs():
     snapshots = importlib.import_module("torchrl_adventurer.envs.snapshot")  # the name `snapshot` is the function now
     assert envs.snapshot is snapshots.snapshot and envs.restore is snapshots.restore
     assert envs.NoveltyMemory is memory.NoveltyMemory and envs.ResetToNovelState is memory.ResetToNovelState
-    assert {"snapshot", "restore", "NoveltyMemory", "ResetToNovelState"} <= set(envs.__all__)
+    assert {"snapshot", "restore", "EnvSnapshot", "NoveltyMemory", "ResetToNovelState"} <= set(envs.__all__)

@@ -147,7 +147,7 @@ def make_worker_env(cfg: PPOConfig, worker: int, num_envs: int, novelty: Novelty
     With ``cfg.resettable`` a ``ResetToNovelState`` follows the novelty, with a
     :class:`NoveltyMemory` whose epoch is the worker's share of one collector batch."""
     kwargs = dict(num_envs=num_envs, seed=cfg.seed + 1000 * worker, sticky_prob=cfg.sticky_prob, max_episode_steps=cfg.max_episode_steps or None, clip_reward=cfg.clip_reward, layout_seed=cfg.layout,
-                  vector=cfg.vector_env and not cfg.resettable)
+                  vector=cfg.vector_env, snapshots=cfg.resettable)
     env = make_env(cfg.env, **kwargs)
     if cfg.resettable:
         if novelty is None:

@@ -155,9 +155,6 @@ class AtariFrames(gym.Wrapper):
         self.ale.restoreState(state["ale_state"])
         self._frames[:] = state["frames"]
         self._t = 0 if new_episode else int(state["t"])
-        unwrapped = self.env.unwrapped
-        if hasattr(unwrapped, "_lives"):  # gymnasium AtariEnv tracks lives for its info
-            unwrapped._lives = self.ale.lives()
         return self._obs()
 
 

@@ -100,15 +100,20 @@ def make_vector_env(name: str, *, num_envs: int, seed: int = 0, sticky_prob: flo
     (``AutoresetMode.DISABLED``), so TorchRL resets the done envs by mask, as
     it does a ``SerialEnv``'s: the step that ends an episode returns its true
     last observation, the reset observation comes in the next root. Rollouts
-    equal a ``SerialEnv``'s step for step (``tests/test_vector_env.py``). It has
-    no per-env handle, so :class:`~torchrl_adventurer.envs.ResetToNovelState`
-    (which restores envs one by one) needs :func:`make_env`'s ``SerialEnv``."""
+    equal a ``SerialEnv``'s step for step (``tests/test_vector_env.py``)."""
     import gymnasium as gym
 
     made = [_gym_env(name, seed=seed + i, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed) for i in range(num_envs)]
     fns = [functools.partial(lambda e: e, gym_env) for gym_env, _ in made]
     vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
     return _wrap(vec, made[0][1], (num_envs,), discrete=task_spec(name).family != "robotics", seed=seed)
+
+
+def _single_env(name: str, *, snapshots: bool, **kwargs) -> EnvBase:
+    from .memory import EnvSnapshot
+
+    env = make_single_env(name, **kwargs)
+    return TransformedEnv(env, EnvSnapshot()) if snapshots else env
 
 
 def make_env(
@@ -121,6 +126,7 @@ def make_env(
     clip_reward: bool = False,
     layout_seed: int | None = 1,
     vector: bool = False,
+    snapshots: bool = False,
 ) -> EnvBase:
     """``num_envs`` copies in a ``SerialEnv`` (seeds ``seed .. seed + num_envs - 1``),
     with ``episode_reward`` (RewardSum, the game score) and, with
@@ -130,16 +136,24 @@ def make_env(
     so the key's +100 weighs as much as any other event).
 
     ``vector=True`` steps the envs in one ``SyncVectorEnv``
-    (:func:`make_vector_env`: the same rollouts, faster, but no per-env
-    access, so not for ``ResetToNovelState``)."""
+    (:func:`make_vector_env`: the same rollouts, faster). ``snapshots=True``
+    puts an :class:`~torchrl_adventurer.envs.EnvSnapshot` first on the
+    gymnasium-backed env(s), for :class:`~torchrl_adventurer.envs.ResetToNovelState`."""
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    fns = [functools.partial(make_single_env, name, seed=seed + i, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed) for i in range(num_envs)]
-    if vector and num_envs > 1:
-        base = make_vector_env(name, num_envs=num_envs, seed=seed, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed)
-    else:
-        base = SerialEnv(num_envs, fns) if num_envs > 1 else fns[0]()
+    from .memory import EnvSnapshot
+
+    kw = dict(sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed)
     transforms = [RewardSum(in_keys=["reward"], out_keys=["episode_reward"])]
+    if vector and num_envs > 1:
+        base = make_vector_env(name, num_envs=num_envs, seed=seed, **kw)
+    elif num_envs > 1:
+        fns = [functools.partial(_single_env, name, seed=seed + i, snapshots=snapshots, **kw) for i in range(num_envs)]
+        base, snapshots = SerialEnv(num_envs, fns), False  # the sub-envs carry the snapshots
+    else:
+        base = make_single_env(name, seed=seed, **kw)
+    if snapshots:
+        transforms.insert(0, EnvSnapshot())
     if clip_reward and task_spec(name).sign_clip:
         transforms.append(SignTransform(in_keys=["reward"], out_keys=["reward"]))
     return TransformedEnv(base, Compose(*transforms))

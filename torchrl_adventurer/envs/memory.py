@@ -1,4 +1,4 @@
-"""The novelty memory and the reset-to-novel-state transform (Appendix A of Liu & Liu)."""
+"""The novelty memory, the env-state transform and the reset-to-novel-state transform (Appendix A of Liu & Liu)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,14 @@ from typing import Any, Literal
 
 import torch
 from tensordict import TensorDictBase
+from tensordict import TensorDict
 from torchrl.data.tensor_specs import Binary, Composite, Unbounded
-from torchrl.envs import EnvBase, SerialEnv
-from torchrl.envs.transforms import Transform
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs.transforms import Compose, Transform
 
-from .snapshot import restore, snapshot, snapshot_wrapper
+from .snapshot import SnapshotError, decode_state, encode_state, encoded_size, gym_sub_envs, restore, snapshot
 
-__all__ = ["NoveltyMemory", "ResetToNovelState"]
+__all__ = ["EnvSnapshot", "NoveltyMemory", "ResetToNovelState"]
 
 
 class NoveltyMemory:
@@ -64,6 +65,7 @@ class NoveltyMemory:
         self.capacity = capacity
         self.weighting = weighting
         self.epoch_length = epoch_length
+        self.seed = seed
         self._rng = random.Random(seed)
         self._counter = itertools.count()
         self._current: list[tuple[float, int, Any]] = []
@@ -133,41 +135,180 @@ class NoveltyMemory:
         return self._stats
 
 
+
+
+def _base_env(env: EnvBase) -> EnvBase:
+    while isinstance(env, TransformedEnv):
+        env = env.base_env
+    return env
+
+
+class EnvSnapshot(Transform):
+    """Carries each env's state in the tensordict, so that an env can be restored
+    to a stored state at reset, in this process or in a ``ParallelEnv`` worker.
+
+    Goes first on a TorchRL env over gymnasium (a ``GymEnv`` / ``GymWrapper`` of
+    one env, or of a ``SyncVectorEnv``, as :func:`~torchrl_adventurer.envs.factory.make_env`
+    builds), where it sees the raw env: every transform after it then sees a
+    restored state as it sees any reset, so frame transforms (``ToTensorImage``,
+    ``CatFrames``, ``ObservationNorm``, ...) apply to the restored observation.
+    In a ``SerialEnv`` or a ``ParallelEnv`` it goes on each sub-env,
+    ``ParallelEnv(n, lambda: TransformedEnv(GymEnv(...), EnvSnapshot()))``: the
+    state then travels to and from the workers through TorchRL's own buffers.
+
+    Each step and each reset writes ``env_state`` (uint8 ``[*batch, capacity]``,
+    :func:`~torchrl_adventurer.envs.snapshot.encode_state` of
+    :func:`~torchrl_adventurer.envs.snapshot.snapshot`): the state each env is
+    in, an observation, so that batched envs pass it on as they pass pixels. A
+    reset whose input holds ``restore=True`` for an env restores that env to
+    the input's ``restore_state`` (state keys, as in TorchRL's stateful envs)
+    instead of its fresh initial state, as a new episode (the step cap
+    restarts; ``restore(..., new_episode=True)``). :class:`ResetToNovelState`
+    writes those requests; by hand::
+
+        td = env.reset()
+        state = td["env_state"].clone()
+        ...
+        env.reset(td.update({"restore_state": state, "restore": torch.ones(1, dtype=torch.bool)}))
+
+    It costs one snapshot per env per step (this package's Montezuma stack,
+    about 43 kB; a raw ALE RGB screen, 115 kB), which is why it is opt-in.
+
+    Keyword Args:
+        capacity: bytes reserved per env state, the same in every worker.
+            Default: the power of two at or above 1.25 times the first state's
+            size (at least 4 kB); a larger state raises a clear error.
+        state_key: Default: ``"env_state"``.
+        request_key: Default: ``"restore_state"``.
+        restore_key: Default: ``"restore"``.
+    """
+
+    def __init__(self, *, capacity: int | None = None, state_key: str = "env_state", request_key: str = "restore_state", restore_key: str = "restore"):
+        super().__init__(in_keys=[], out_keys=[state_key])
+        if capacity is not None and capacity <= 16:
+            raise ValueError(f"capacity must hold an encoded state (> 16 bytes), got {capacity}")
+        self.capacity = capacity
+        self.state_key, self.request_key, self.restore_key = state_key, request_key, restore_key
+        self._envs: list | None = None
+
+    def _gym_envs(self) -> list:
+        if self._envs is None:
+            parent = self.parent
+            if parent is None:
+                raise RuntimeError("EnvSnapshot is not attached to an env")
+            if isinstance(parent, TransformedEnv) and len(_transforms(parent.transform)):
+                raise ValueError(
+                    f"EnvSnapshot must come first, on the gymnasium-backed env itself, but "
+                    f"{', '.join(type(t).__name__ for t in _transforms(parent.transform))} come before it: a restored "
+                    "observation would skip them"
+                )
+            envs = gym_sub_envs(_base_env(parent))  # raises SnapshotError for envs it cannot reach
+            for g in envs:
+                snapshot(g)  # raises SnapshotError now, when the env is built, not mid-run
+            self._envs = envs
+            if self.capacity is None:
+                # a power of two: every worker of a ParallelEnv (and its metadata copy) must agree on the
+                # width, and their first states differ by a few bytes (ALE's RNG, MiniGrid's objects)
+                need = max(4096, int(encoded_size(snapshot(envs[0])) * 1.25))
+                self.capacity = 1 << (need - 1).bit_length()
+        return self._envs
+
+    def _write_states(self, td) -> None:
+        envs = self._gym_envs()
+        out = torch.zeros(len(envs), self.capacity, dtype=torch.uint8)
+        for i, g in enumerate(envs):
+            encode_state(snapshot(g), out[i])
+        td.set(self.state_key, out.reshape(*td.batch_size, self.capacity))
+
+    def _step(self, tensordict, next_tensordict):
+        self._write_states(next_tensordict)
+        return next_tensordict
+
+    def _reset(self, tensordict, tensordict_reset):
+        envs = self._gym_envs()
+        flags = None if tensordict is None else tensordict.get(self.restore_key, None)
+        if flags is not None and flags.any():
+            states = tensordict.get(self.request_key).reshape(len(envs), -1)
+            base = _base_env(self.parent)
+            for i in flags.reshape(-1).nonzero().reshape(-1).tolist():
+                obs = restore(envs[i], decode_state(states[i]), new_episode=True)
+                if not base.batch_size:
+                    tensordict_reset.update(base.read_obs(obs))
+                else:
+                    stacked = base.read_obs(_stack_like([obs] * len(envs)))
+                    for key, value in stacked.items():
+                        tensordict_reset.get(key)[i] = value[i]
+        self._write_states(tensordict_reset)
+        # the request keys, empty, as a TensorDictPrimer would: rollouts carry every state key
+        shape = tensordict_reset.batch_size
+        tensordict_reset.set(self.request_key, torch.zeros(*shape, self.capacity, dtype=torch.uint8))
+        tensordict_reset.set(self.restore_key, torch.zeros(*shape, 1, dtype=torch.bool))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        self._gym_envs()  # validate, and size the buffers, when the specs are built
+        observation_spec[self.state_key] = Unbounded(shape=(*observation_spec.shape, self.capacity), dtype=torch.uint8)
+        return observation_spec
+
+    def transform_state_spec(self, state_spec: Composite) -> Composite:
+        self._gym_envs()
+        shape = state_spec.shape
+        state_spec[self.request_key] = Unbounded(shape=(*shape, self.capacity), dtype=torch.uint8)
+        state_spec[self.restore_key] = Binary(n=1, shape=(*shape, 1), dtype=torch.bool)
+        return state_spec
+
+
+def _transforms(t) -> list:
+    return list(t.transforms) if isinstance(t, Compose) else [t]
+
+
+def _stack_like(obs: list):
+    """Stack single-env gymnasium observations (arrays or dicts of arrays) into a batch."""
+    import numpy as np
+
+    if isinstance(obs[0], dict):
+        return {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+    return np.stack(obs)
+
+
 class ResetToNovelState(Transform):
     """Start episodes from novel states of the previous epoch (the resettable premise).
 
-    Goes after a :class:`~torchrl_adventurer.envs.NoveltyTransform`, on a single
-    env built by :func:`~torchrl_adventurer.envs.factory.make_single_env` or on
-    a ``SerialEnv`` of such envs (the layout of
-    :func:`~torchrl_adventurer.envs.factory.make_env`), so that the novelty of
-    all sub-envs is scored in one batch; all sub-envs share the memory.
+    Goes after a :class:`~torchrl_adventurer.envs.NoveltyTransform`, on any
+    TorchRL env whose gymnasium-backed envs carry an :class:`EnvSnapshot`:
+    a single env, a ``SerialEnv`` or a ``ParallelEnv`` of them, or
+    :func:`~torchrl_adventurer.envs.factory.make_env` with ``snapshots=True``.
+    All envs share the memory, and the novelty of all of them is scored in one
+    batch. It reads the states from the tensordict, so it never reaches into
+    the envs, and a restore is a reset of the env under it: the transforms
+    between :class:`EnvSnapshot` and this one see the restored observation.
 
-    * ``_step``: offers each sub-env's new state with its novelty to the
-      memory, snapshotting only the states that enter; counts the steps of the
-      memory's epoch.
-    * ``_reset``: for each sub-env being reset, once the previous epoch's memory
-      is non-empty, restores a sampled state (with probability ``probability``)
+    * ``_step``: offers each env's new state (``env_state``) with its novelty
+      to the memory; counts the steps of the memory's epoch. It removes
+      ``env_state`` from what it passes on, so a collector does not store it.
+    * ``_reset``: for each env being reset, once the previous epoch's memory is
+      non-empty, asks (with probability ``probability``) for a sampled state
       instead of the env's initial state, and writes that state's stored
       novelty; in the first epoch it is a plain reset. A restored state starts
-      a new episode with the full step cap (``restore(..., new_episode=True)``):
-      with the stored count, novel states late in an episode left episodes of
-      one step (FetchPickAndPlace: all of them, at its 50-step cap).
+      a new episode with the full step cap: with the stored count, novel states
+      late in an episode left episodes of one step (FetchPickAndPlace: all of
+      them, at its 50-step cap).
 
     * **Delayed admission.** A candidate state (one novel enough to enter)
-      is snapshotted at once but only enters the memory ``admit_delay`` steps
-      later, and only if the episode neither terminated nor lost a life in
-      between (read from ``lives_key`` when the env reports it; Atari does).
-      Death animations and falls are novel to every estimator, so without
-      this the memory filled with states a few steps from losing a life:
-      51 % of a BiGAN top-64 memory had 2 lives or fewer against 36 % of the
-      batch, and restored episodes ended at once. States of a truncated
-      episode are admitted at the truncation. ``admit_delay=0`` admits at once.
+      only enters the memory ``admit_delay`` steps later, and only if the
+      episode neither terminated nor lost a life in between (read from
+      ``lives_key`` when the env reports it; Atari does). Death animations and
+      falls are novel to every estimator, so without this the memory filled
+      with states a few steps from losing a life: 51 % of a BiGAN top-64
+      memory had 2 lives or fewer against 36 % of the batch, and restored
+      episodes ended at once. States of a truncated episode are admitted at
+      the truncation. ``admit_delay=0`` admits at once.
 
     Writes ``reset_from_memory`` (bool, whether the running episode started
-    from memory) and ``memory_novelty`` (min / mean / max novelty of the
-    previous epoch's memory) and ``memory_near_death`` (:meth:`near_death_share`
-    so far). :attr:`dropped_near_death` and :attr:`admitted` count the
-    candidates left out and let in.
+    from memory), ``memory_novelty`` (min / mean / max novelty of the previous
+    epoch's memory) and ``memory_near_death`` (:meth:`near_death_share` so
+    far). :attr:`dropped_near_death` and :attr:`admitted` count the candidates
+    left out and let in.
 
     Args:
         memory: the :class:`NoveltyMemory`.
@@ -179,10 +320,12 @@ class ResetToNovelState(Transform):
             (Montezuma's death sequence is about 12 agent steps long).
         lives_key: the observation key of the lives count. Default: ``"lives"``
             (ignored when the env has no such key).
+        state_key, request_key, restore_key: :class:`EnvSnapshot`'s keys.
     """
 
-    def __init__(self, memory: NoveltyMemory, *, novelty_key: str = "novelty", probability: float = 1.0, admit_delay: int = 12, lives_key: str = "lives"):
-        super().__init__(in_keys=[novelty_key], out_keys=["reset_from_memory", "memory_novelty", "memory_near_death"])
+    def __init__(self, memory: NoveltyMemory, *, novelty_key: str = "novelty", probability: float = 1.0, admit_delay: int = 12,
+                 lives_key: str = "lives", state_key: str = "env_state", request_key: str = "restore_state", restore_key: str = "restore"):
+        super().__init__(in_keys=[novelty_key, state_key], out_keys=["reset_from_memory", "memory_novelty", "memory_near_death"])
         if not isinstance(memory, NoveltyMemory):
             raise TypeError(f"ResetToNovelState needs a NoveltyMemory, got {type(memory).__name__}")
         if not 0.0 <= probability <= 1.0:
@@ -192,47 +335,35 @@ class ResetToNovelState(Transform):
         self.memory = memory
         self.probability = probability
         self.admit_delay = int(admit_delay)
-        self.lives_key = lives_key
+        self.novelty_key, self.lives_key = novelty_key, lives_key
+        self.state_key, self.request_key, self.restore_key = state_key, request_key, restore_key
+        self._rng = random.Random(None if memory.seed is None else memory.seed + 1)
         self._from_memory: torch.Tensor | None = None
-        self._rng = random.Random(memory._rng.random())
+        self._requested: dict[int, float] = {}
+        self._batch_shape = torch.Size([])
         self._pending: list[deque] = []
         self._lives: list[int | None] = []
         self.dropped_near_death = 0
         self.admitted = 0
 
-    def _sub_envs(self, env=None) -> list[EnvBase]:
-        """The single envs under the parent: the base env itself, or a SerialEnv's sub-envs."""
-        base = getattr(env if env is not None else self.parent, "base_env", env)
-        if base.batch_size == torch.Size([]):
-            return [base]
-        if isinstance(base, SerialEnv) and len(base.batch_size) == 1:
-            if base.is_closed:
-                base.start()
-            return list(base._envs)
-        raise ValueError(
-            f"ResetToNovelState goes on a single env or on a SerialEnv of single envs (it restores each sub-env "
-            f"in this process), got a {type(base).__name__} with batch size {tuple(base.batch_size)}"
-        )
-
-    def _validate(self, env) -> None:
-        for sub in self._sub_envs(env):
-            snapshot_wrapper(sub)  # raises SnapshotError when the env is built, not mid-run
-
-    def set_container(self, container) -> None:
-        super().set_container(container)
-        if isinstance(container, EnvBase):  # inside a Compose, the specs check below does it
-            self._validate(container)
+    def _num_envs(self, shape: torch.Size) -> int:
+        n = shape.numel()
+        if len(self._pending) != n:
+            self._pending, self._lives = [deque() for _ in range(n)], [None] * n
+        return n
 
     def _flag_buffer(self, shape: torch.Size) -> torch.Tensor:
         if self._from_memory is None or self._from_memory.shape != (*shape, 1):
             self._from_memory = torch.zeros(*shape, 1, dtype=torch.bool)
         return self._from_memory
 
-    def _flags(self, td: TensorDictBase) -> None:
+    def _flags(self, td: TensorDictBase) -> TensorDictBase:
         shape = td.batch_size
+        td = td.exclude(self.state_key, self.request_key, self.restore_key)
         td.set("reset_from_memory", self._flag_buffer(shape).clone())
         td.set("memory_novelty", torch.tensor(self.memory.stats(), dtype=torch.float32).expand(*shape, 3).clone())
         td.set("memory_near_death", torch.full((*shape, 1), self.near_death_share(), dtype=torch.float32))
+        return td
 
     def _admit(self, pending: deque, *, due_only: bool) -> None:
         """Move the candidates whose wait is over (all of them unless ``due_only``) into the memory."""
@@ -242,19 +373,18 @@ class ResetToNovelState(Transform):
                 self.admitted += 1
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        envs = self._sub_envs()
-        novelty = next_tensordict.get(self.in_keys[0]).reshape(-1).tolist()
-        if len(self._pending) != len(envs):
-            self._pending, self._lives = [deque() for _ in envs], [None] * len(envs)
+        n = self._num_envs(next_tensordict.batch_size)
+        novelty = next_tensordict.get(self.novelty_key).reshape(-1).tolist()
+        states = next_tensordict.get(self.state_key).reshape(n, -1)
         lives = next_tensordict.get(self.lives_key, None)
-        lives = [None] * len(envs) if lives is None else lives.reshape(len(envs), -1)[:, 0].tolist()
+        lives = [None] * n if lives is None else lives.reshape(n, -1)[:, 0].tolist()
         terminated = next_tensordict.get("terminated").reshape(-1).tolist()
         done = next_tensordict.get("done").reshape(-1).tolist()
-        for i, (env, b) in enumerate(zip(envs, novelty)):
+        for i, b in enumerate(novelty):
             pending = self._pending[i]
             died = bool(terminated[i]) or (lives[i] is not None and self._lives[i] is not None and lives[i] < self._lives[i])
             self._lives[i] = lives[i]
-            # every pending entry ages by one step: (steps left, novelty, snapshot)
+            # every pending entry ages by one step: (steps left, novelty, encoded state)
             for j, (left, pb, st) in enumerate(pending):
                 pending[j] = (left - 1, pb, st)
             if died:
@@ -262,11 +392,10 @@ class ResetToNovelState(Transform):
                 pending.clear()
                 continue
             if self.memory.would_enter(b) and not done[i]:
-                pending.append((self.admit_delay, b, snapshot(env)))
+                pending.append((self.admit_delay, b, states[i].clone()))
             self._admit(pending, due_only=not done[i])  # a truncated episode ended without a death
-        self.memory.tick(len(novelty))
-        self._flags(next_tensordict)
-        return next_tensordict
+        self.memory.tick(n)
+        return self._flags(next_tensordict)
 
     def near_death_share(self) -> float:
         """Share of the candidates left out because a life was lost (or the
@@ -275,42 +404,77 @@ class ResetToNovelState(Transform):
         total = self.dropped_near_death + self.admitted
         return self.dropped_near_death / total if total else 0.0
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        shape = tensordict_reset.batch_size  # () for a single env, (N,) for a SerialEnv
-        envs = self._sub_envs()
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
+        """Before the env under it resets: choose the envs that start from memory
+        and write their states as :class:`EnvSnapshot`'s restore requests."""
+        shape = self._batch_shape
+        n = self._num_envs(shape)
         mask = None if tensordict is None else tensordict.get("_reset", None)
-        mask = [True] * len(envs) if mask is None else mask.reshape(-1).tolist()
+        mask = [True] * n if mask is None else mask.reshape(n, -1).any(-1).tolist()
+        self._requested = {}
+        if not self.memory.previous_size:
+            return tensordict
+        chosen = [(i, *self.memory.sample()) for i in range(n) if mask[i] and self._rng.random() < self.probability]
+        if not chosen:
+            return tensordict
+        width = max(int(s.numel()) for _, s, _ in chosen)
+        states = torch.zeros(n, width, dtype=torch.uint8)
+        flags = torch.zeros(n, 1, dtype=torch.bool)
+        for i, state, b in chosen:
+            states[i, : state.numel()] = state
+            flags[i] = True
+            self._requested[i] = b
+        if tensordict is None:
+            tensordict = TensorDict(batch_size=shape)
+            if shape:
+                tensordict.set("_reset", torch.ones(*shape, 1, dtype=torch.bool))
+        else:
+            tensordict = tensordict.clone(False)
+        tensordict.set(self.request_key, states.reshape(*shape, width))
+        tensordict.set(self.restore_key, flags.reshape(*shape, 1))
+        return tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        shape = tensordict_reset.batch_size  # () for a single env, (N,) for a batch
+        n = self._num_envs(shape)
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        mask = [True] * n if mask is None else mask.reshape(n, -1).any(-1).tolist()
         flags = self._flag_buffer(shape).view(-1)
-        novelty = tensordict_reset.get(self.in_keys[0]).view(len(envs), -1)
-        if len(self._pending) != len(envs):
-            self._pending, self._lives = [deque() for _ in envs], [None] * len(envs)
-        for i, (env, resetting) in enumerate(zip(envs, mask)):
-            if not resetting:
-                continue
-            flags[i] = False
-            if self.memory.previous_size and self._rng.random() < self.probability:
-                state, b = self.memory.sample()
-                obs = restore(env, state, new_episode=True)
-                if shape == torch.Size([]):
-                    tensordict_reset.update(obs)
-                else:
-                    for key, value in obs.items():
-                        tensordict_reset.get(key)[i] = value
-                novelty[i] = b
-                flags[i] = True
+        novelty = tensordict_reset.get(self.novelty_key).view(n, -1)
+        for i in range(n):
+            if mask[i]:
+                flags[i] = i in self._requested
+                if i in self._requested:
+                    novelty[i] = self._requested[i]
+        self._requested = {}
         lives = tensordict_reset.get(self.lives_key, None)
-        lives = [None] * len(envs) if lives is None else lives.reshape(len(envs), -1)[:, 0].tolist()
-        for i, resetting in enumerate(mask):
-            if resetting:
+        lives = [None] * n if lives is None else lives.reshape(n, -1)[:, 0].tolist()
+        for i in range(n):
+            if mask[i]:
                 self._lives[i] = lives[i]  # the new episode's count (a restored state's own)
-        self._flags(tensordict_reset)
-        return tensordict_reset
+        return self._flags(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        if self.parent is not None:
-            self._validate(self.parent)
         shape = observation_spec.shape
+        self._batch_shape = shape  # the env's batch shape, for the resets that come with no tensordict
+        if self.state_key not in observation_spec.keys():
+            raise SnapshotError(_NO_SNAPSHOT.format(key=self.state_key))
+        del observation_spec[self.state_key]  # read here, not passed on: a collector would store it
         observation_spec["reset_from_memory"] = Binary(n=1, shape=(*shape, 1), dtype=torch.bool)
         observation_spec["memory_novelty"] = Unbounded(shape=(*shape, 3), dtype=torch.float32)
         observation_spec["memory_near_death"] = Unbounded(shape=(*shape, 1), dtype=torch.float32)
         return observation_spec
+
+    def transform_state_spec(self, state_spec: Composite) -> Composite:
+        if self.request_key not in state_spec.keys() or self.restore_key not in state_spec.keys():
+            raise SnapshotError(_NO_SNAPSHOT.format(key=self.request_key))
+        del state_spec[self.request_key]
+        del state_spec[self.restore_key]
+        return state_spec
+
+
+_NO_SNAPSHOT = (
+    "ResetToNovelState reads and restores the envs' states through {key!r}, which no EnvSnapshot provides: put "
+    "EnvSnapshot() first on each gymnasium-backed env (TransformedEnv(GymEnv(...), EnvSnapshot()), inside each "
+    "SerialEnv / ParallelEnv sub-env), or build the env with make_env(..., snapshots=True)"
+)

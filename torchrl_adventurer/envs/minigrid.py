@@ -12,10 +12,11 @@ one is reported beside it.
 
 from __future__ import annotations
 
-import copy
 
 import gymnasium as gym
 import numpy as np
+
+from .snapshot import minigrid_state, set_minigrid_state
 
 __all__ = ["MINIGRID_TASKS", "MiniGridPixels", "make_minigrid_gym"]
 
@@ -137,29 +138,17 @@ class MiniGridPixels(gym.Wrapper):
         return spec.id if spec is not None else type(self.env.unwrapped).__name__
 
     def snapshot(self) -> dict:
-        """The grid (a deep copy: doors open, keys picked up), the agent's
-        position, direction and carried object, and the step count."""
-        u = self.env.unwrapped
-        return {
-            "env_id": self._env_id(),
-            "grid": copy.deepcopy(u.grid),
-            "agent_pos": tuple(int(v) for v in u.agent_pos),
-            "agent_dir": int(u.agent_dir),
-            "carrying": copy.deepcopy(u.carrying),
-            "step_count": int(u.step_count),
-        }
+        """The grid (doors open, keys picked up), the agent's position,
+        direction and carried object, and the step count
+        (:func:`~torchrl_adventurer.envs.snapshot.minigrid_state`)."""
+        return {"env_id": self._env_id(), **minigrid_state(self.env.unwrapped)}
 
     def restore(self, state: dict, *, new_episode: bool = False) -> dict:
         """Restore a :meth:`snapshot`; ``new_episode=True`` starts the step
         count (and so the episode's step cap) at 0."""
         if state.get("env_id") != self._env_id():
             raise ValueError(f"snapshot of {state.get('env_id')!r} cannot be restored into {self._env_id()!r}")
-        u = self.env.unwrapped
-        u.grid = copy.deepcopy(state["grid"])
-        u.agent_pos = state["agent_pos"]
-        u.agent_dir = state["agent_dir"]
-        u.carrying = copy.deepcopy(state["carrying"])
-        u.step_count = 0 if new_episode else state["step_count"]
+        set_minigrid_state(self.env.unwrapped, state, new_episode=new_episode)
         return self.observe()
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+from .snapshot import elapsed_steps, mujoco_state, robot_obs, set_elapsed_steps, set_mujoco_state
+
 __all__ = ["ROBOTICS_TASKS", "FlatGoalObservation", "make_robotics_gym"]
 
 ROBOTICS_TASKS = {
@@ -57,39 +59,25 @@ class FlatGoalObservation(gym.ObservationWrapper):
         return self.env.spec.id if self.env.spec else type(self.env.unwrapped).__name__
 
     def snapshot(self) -> dict:
-        """MuJoCo's full integration state (``mj_getState`` with ``mjSTATE_INTEGRATION``:
-        time, qpos, qvel, act, solver warm start, ctrl, applied forces, mocap pos /
-        quat, eq_active, userdata), the goal and the TimeLimit step counter. The
-        warm start and ctrl matter: without them a replay drifts after a few steps."""
-        import mujoco
-
+        """MuJoCo's full integration state (:func:`~torchrl_adventurer.envs.snapshot.mujoco_state`),
+        the goal and the TimeLimit step counter."""
         u = self.env.unwrapped
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        state = np.empty(mujoco.mj_stateSize(u.model, spec))
-        mujoco.mj_getState(u.model, u.data, state, spec)
         tl = _time_limit(self.env)
-        return {
-            "env_id": self._env_id(),
-            "mj_state": state,
-            "goal": np.array(u.goal, copy=True),
-            "elapsed_steps": -1 if tl is None or tl._elapsed_steps is None else int(tl._elapsed_steps),
-        }
+        steps = None if tl is None else elapsed_steps(tl)
+        return {"env_id": self._env_id(), "mj_state": mujoco_state(u), "goal": np.array(u.goal, copy=True), "elapsed_steps": -1 if steps is None else int(steps)}
 
     def restore(self, state: dict, *, new_episode: bool = False) -> np.ndarray:
         """Restore a :meth:`snapshot`; ``new_episode=True`` starts the TimeLimit
         count at 0 (a full episode from there) instead of the stored count."""
-        import mujoco
-
         u = self.env.unwrapped
         if state.get("env_id") != self._env_id():
             raise ValueError(f"snapshot of {state.get('env_id')!r} cannot be restored into {self._env_id()!r}")
-        mujoco.mj_setState(u.model, u.data, state["mj_state"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        set_mujoco_state(u, state["mj_state"])
         u.goal = np.array(state["goal"], copy=True)
-        mujoco.mj_forward(u.model, u.data)
         tl = _time_limit(self.env)
         if tl is not None and state["elapsed_steps"] >= 0:
-            tl._elapsed_steps = 0 if new_episode else state["elapsed_steps"]
-        obs = u._get_obs()
+            set_elapsed_steps(tl, 0 if new_episode else state["elapsed_steps"])
+        obs = robot_obs(u)
         self._track(obs, {}, start=True)  # displacement counts from the restored state
         return self.observation(obs)
 

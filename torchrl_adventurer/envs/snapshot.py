@@ -1,69 +1,263 @@
-"""Snapshots of env state for the resettable premise (Appendix A of Liu & Liu).
+"""Snapshots of env state for the resettable premise (Appendix A of Liu & Liu),
+and the one adapter that reaches into TorchRL's and gymnasium's internals.
 
-``snapshot(env)`` / ``restore(env, state)`` work on a TorchRL ``GymWrapper`` /
-``GymEnv`` (or a ``TransformedEnv`` around one) and on the gymnasium env under
-it, as long as the gymnasium wrapper chain holds one of this package's
-snapshot-capable wrappers:
+``snapshot(env)`` / ``restore(env, state)`` work on a TorchRL ``GymEnv`` /
+``GymWrapper`` (or a ``TransformedEnv`` around one), on this package's factory
+envs and on the gymnasium env under them:
 
-* :class:`~torchrl_adventurer.envs.atari.AtariFrames` (ALE): ``cloneState(include_rng=True)``
-  plus the frame stack (the screen is stale right after ``restoreState``), the
-  episode step counter and the lives count;
-* :class:`~torchrl_adventurer.envs.robotics.FlatGoalObservation` (MuJoCo
-  robotics): qpos, qvel, act, mocap pos / quat, time, goal and the TimeLimit
-  step counter, then ``mj_forward``.
+* this package's snapshot-capable wrappers, found anywhere in the gymnasium
+  wrapper chain: :class:`~torchrl_adventurer.envs.atari.AtariFrames` (its frame
+  stack, step count and lives count with the ALE state),
+  :class:`~torchrl_adventurer.envs.robotics.FlatGoalObservation` and
+  :class:`~torchrl_adventurer.envs.minigrid.MiniGridPixels`;
+* plain gymnasium envs over ALE (``gym.make("ALE/...-v5")``:
+  ``clone_state(include_rng=True)`` and the screen, which ALE does not redraw
+  on ``restore_state``), gymnasium-robotics MuJoCo envs (``mj_getState`` of the
+  full integration state, and the goal) and MiniGrid envs (grid, agent and
+  step count).
 
-Every snapshot names the env id it came from; restoring it into another env
-raises.
+Wrappers above the state's owner are replayed: a ``gym.ObservationWrapper``
+maps the restored observation, ``TimeLimit`` counters are stored and restored,
+and a wrapper whose state a snapshot cannot hold raises :class:`SnapshotError`
+naming it. Every snapshot names the env id it came from; restoring it into
+another env raises.
+
+:func:`encode_state` / :func:`decode_state` turn a snapshot into a fixed-size
+uint8 tensor and back, so that snapshots travel in tensordicts (through the
+shared buffers of a ``ParallelEnv``): :class:`~torchrl_adventurer.envs.EnvSnapshot`
+uses them.
+
+**Private reaches.** Everything below that touches a private attribute of
+TorchRL or gymnasium goes through the functions of this module, and
+``tests/test_resettable.py`` pins the versions it was written for
+(:data:`WRITTEN_FOR`): ``GymWrapper._env`` (TorchRL keeps the gymnasium env
+there and has no public accessor), ``TimeLimit._elapsed_steps`` (gymnasium has
+no setter) and ``MujocoRobotEnv._get_obs`` (gymnasium-robotics computes the
+observation of the current MuJoCo state nowhere else).
 """
 
 from __future__ import annotations
 
+import pickle
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
+import torch
 from tensordict import TensorDict
 from torchrl.envs import EnvBase, TransformedEnv
 
-__all__ = ["snapshot", "restore", "snapshot_wrapper", "SnapshotError"]
+__all__ = [
+    "WRITTEN_FOR", "SnapshotError", "decode_state", "elapsed_steps", "encode_state", "gym_env_of", "gym_sub_envs", "restore",
+    "set_elapsed_steps", "snapshot", "snapshot_owner",
+]
+
+#: The versions the private reaches of this module were written and tested for.
+WRITTEN_FOR = {"torchrl": "0.15", "gymnasium": "1.4", "ale_py": "0.12", "gymnasium_robotics": "1.4", "minigrid": "3.3"}
+
+_HEADER = 8  # bytes of the payload length in front of an encoded state
 
 
 class SnapshotError(TypeError):
     """The env cannot snapshot and restore its state."""
 
 
-def _gym_env(env: Any) -> gym.Env:
+# ---------------------------------------------------------------- private reaches
+def gym_env_of(env: Any) -> gym.Env:
+    """The gymnasium env (or vector env) under a TorchRL ``GymWrapper``, a
+    ``TransformedEnv`` around one, or ``env`` itself if it is a gymnasium env."""
     while isinstance(env, TransformedEnv):
         env = env.base_env
     if isinstance(env, EnvBase):
-        inner = getattr(env, "_env", None)
-        if not isinstance(inner, gym.Env):
-            raise SnapshotError(f"{type(env).__name__} is not a TorchRL wrapper of a single gymnasium env (batched envs snapshot per sub-env)")
+        inner = getattr(env, "_env", None)  # GymWrapper keeps it here, with no public accessor
+        if not isinstance(inner, (gym.Env, gym.vector.VectorEnv)):
+            raise SnapshotError(
+                f"{type(env).__name__} is not a TorchRL wrapper of a gymnasium env; batched TorchRL envs (SerialEnv, "
+                "ParallelEnv) snapshot per sub-env: put EnvSnapshot() on each sub-env"
+            )
         return inner
-    if isinstance(env, gym.Env):
+    if isinstance(env, (gym.Env, gym.vector.VectorEnv)):
         return env
     raise SnapshotError(f"cannot snapshot a {type(env).__name__}")
 
 
-def snapshot_wrapper(env: Any):
-    """The snapshot-capable gymnasium wrapper inside ``env``; raises :class:`SnapshotError` if none."""
-    g = _gym_env(env)
-    cur = g
-    while True:
-        if hasattr(type(cur), "snapshot") and hasattr(type(cur), "restore"):
-            return cur
-        if not isinstance(cur, gym.Wrapper):
-            break
-        cur = cur.env
+def gym_sub_envs(env: Any) -> list[gym.Env]:
+    """The single gymnasium envs of ``env``: one, or a ``SyncVectorEnv``'s ``envs``."""
+    g = gym_env_of(env)
+    if isinstance(g, gym.vector.SyncVectorEnv):
+        return list(g.envs)
+    if isinstance(g, gym.vector.VectorEnv):
+        raise SnapshotError(f"{type(g).__name__} runs its envs out of reach (another process); use a SyncVectorEnv or a ParallelEnv of single envs")
+    return [g]
+
+
+def elapsed_steps(wrapper: gym.wrappers.TimeLimit) -> int | None:
+    return wrapper._elapsed_steps  # gymnasium has no public getter
+
+
+def set_elapsed_steps(wrapper: gym.wrappers.TimeLimit, steps: int | None) -> None:
+    wrapper._elapsed_steps = steps  # gymnasium has no public setter
+
+
+def robot_obs(unwrapped) -> dict:
+    return unwrapped._get_obs()  # the only place gymnasium-robotics builds the observation of the current state
+
+
+# ---------------------------------------------------------------- state owners
+def _env_id(g: gym.Env) -> str:
     spec = getattr(g, "spec", None)
+    return spec.id if spec is not None else type(g.unwrapped).__name__
+
+
+def _is_package_wrapper(w) -> bool:
+    return hasattr(type(w), "snapshot") and hasattr(type(w), "restore")
+
+
+def _is_ale(u) -> bool:
+    return hasattr(u, "ale") and hasattr(u, "clone_state") and hasattr(u, "restore_state")
+
+
+def _is_mujoco_robot(u) -> bool:
+    return all(hasattr(u, a) for a in ("model", "data", "goal", "_get_obs"))
+
+
+def _is_minigrid(u) -> bool:
+    return all(hasattr(u, a) for a in ("grid", "agent_pos", "agent_dir", "carrying", "step_count", "gen_obs"))
+
+
+def _ale_screen(u) -> np.ndarray:
+    """The observation ALE would give now, read through its public API."""
+    shape = u.observation_space.shape
+    if len(shape) == 3:
+        return u.ale.getScreenRGB()
+    if len(shape) == 2:
+        return u.ale.getScreenGrayscale()
+    return u.ale.getRAM()
+
+
+def minigrid_state(u) -> dict:
+    """Grid (doors open, keys picked up), agent position, direction, carried object and step count."""
+    return {"grid": pickle.dumps(u.grid), "agent_pos": tuple(int(v) for v in u.agent_pos), "agent_dir": int(u.agent_dir),
+            "carrying": pickle.dumps(u.carrying), "step_count": int(u.step_count)}
+
+
+def set_minigrid_state(u, state: dict, *, new_episode: bool) -> None:
+    u.grid = pickle.loads(state["grid"])
+    u.agent_pos = state["agent_pos"]
+    u.agent_dir = state["agent_dir"]
+    u.carrying = pickle.loads(state["carrying"])
+    u.step_count = 0 if new_episode else state["step_count"]
+
+
+def mujoco_state(u) -> np.ndarray:
+    """MuJoCo's full integration state (``mj_getState`` with ``mjSTATE_INTEGRATION``:
+    time, qpos, qvel, act, solver warm start, ctrl, applied forces, mocap pos /
+    quat, eq_active, userdata). The warm start and ctrl matter: without them a
+    replay drifts after a few steps."""
+    import mujoco
+
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    state = np.empty(mujoco.mj_stateSize(u.model, spec))
+    mujoco.mj_getState(u.model, u.data, state, spec)
+    return state
+
+
+def set_mujoco_state(u, state: np.ndarray) -> None:
+    import mujoco
+
+    mujoco.mj_setState(u.model, u.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+    mujoco.mj_forward(u.model, u.data)
+
+
+def _chain(g: gym.Env) -> list[gym.Env]:
+    """The wrapper chain from the outermost wrapper to the unwrapped env."""
+    out = [g]
+    while isinstance(out[-1], gym.Wrapper):
+        out.append(out[-1].env)
+    return out
+
+
+def snapshot_owner(env: Any) -> gym.Env:
+    """What holds the state of ``env``: this package's snapshot-capable wrapper,
+    or the unwrapped env when it is an ALE, MuJoCo robotics or MiniGrid env;
+    raises :class:`SnapshotError` if none."""
+    chain = _chain(gym_sub_envs(env)[0] if not isinstance(env, gym.Env) else env)
+    for w in chain:
+        if _is_package_wrapper(w):
+            return w
+    u = chain[-1]
+    if _is_ale(u) or _is_mujoco_robot(u) or _is_minigrid(u):
+        return u
     raise SnapshotError(
-        f"env {spec.id if spec else type(g).__name__!r} cannot snapshot its state: build it with "
-        "torchrl_adventurer.envs.factory.make_single_env (ALE via AtariFrames, robotics via FlatGoalObservation)"
+        f"env {_env_id(chain[0])!r} cannot snapshot its state: snapshots cover ALE, gymnasium-robotics MuJoCo and "
+        "MiniGrid envs (plain or from torchrl_adventurer.envs.factory)"
     )
 
 
+def _above(g: gym.Env, owner: gym.Env) -> list[gym.Env]:
+    """The wrappers above ``owner``, outermost first; refuses one whose state a snapshot cannot hold."""
+    chain = _chain(g)
+    above = chain[: chain.index(owner)]
+    for w in above:
+        if isinstance(w, (gym.ObservationWrapper, gym.RewardWrapper, gym.ActionWrapper, gym.wrappers.TimeLimit,
+                          gym.wrappers.OrderEnforcing, gym.wrappers.PassiveEnvChecker)):
+            continue
+        raise SnapshotError(f"cannot restore through the {type(w).__name__} wrapper of {_env_id(g)!r}: its state is not in the snapshot")
+    return above
+
+
+def _gym_snapshot(g: gym.Env) -> dict:
+    owner = snapshot_owner(g)
+    above = _above(g, owner)
+    if _is_package_wrapper(owner):
+        inner = owner.snapshot()
+    elif _is_ale(owner):
+        inner = {"ale_state": owner.clone_state(include_rng=True), "screen": _ale_screen(owner).copy()}
+    elif _is_mujoco_robot(owner):
+        inner = {"mj_state": mujoco_state(owner), "goal": np.array(owner.goal, copy=True)}
+    else:
+        inner = minigrid_state(owner)
+    limits = [elapsed_steps(w) for w in above if isinstance(w, gym.wrappers.TimeLimit)]
+    return {"env_id": _env_id(g), "inner": inner, "time_limits": limits}
+
+
+def _gym_restore(g: gym.Env, state: dict, *, new_episode: bool):
+    if state.get("env_id") != _env_id(g):
+        raise ValueError(f"snapshot of {state.get('env_id')!r} cannot be restored into {_env_id(g)!r}")
+    owner = snapshot_owner(g)
+    above = _above(g, owner)
+    inner = state["inner"]
+    if _is_package_wrapper(owner):
+        obs = owner.restore(inner, new_episode=new_episode)
+    elif _is_ale(owner):
+        owner.restore_state(inner["ale_state"])
+        obs = inner["screen"].copy()
+    elif _is_mujoco_robot(owner):
+        set_mujoco_state(owner, inner["mj_state"])
+        owner.goal = np.array(inner["goal"], copy=True)
+        obs = robot_obs(owner)
+    else:
+        set_minigrid_state(owner, inner, new_episode=new_episode)
+        obs = owner.gen_obs()
+    limits = iter(state["time_limits"])
+    for w in above:
+        if isinstance(w, gym.wrappers.TimeLimit):
+            stored = next(limits)
+            set_elapsed_steps(w, 0 if new_episode and stored is not None else stored)
+    for w in reversed(above):
+        if isinstance(w, gym.ObservationWrapper):
+            obs = w.observation(obs)
+    return obs
+
+
+# ---------------------------------------------------------------- public API
 def snapshot(env: Any) -> dict:
-    """The env's current state, enough to :func:`restore` it exactly."""
-    return snapshot_wrapper(env).snapshot()
+    """The state of a single env (a TorchRL wrapper of one gymnasium env, or the
+    gymnasium env), enough to :func:`restore` it exactly."""
+    subs = gym_sub_envs(env) if not isinstance(env, gym.Env) else [env]
+    if len(subs) != 1:
+        raise SnapshotError(f"snapshot takes a single env, got {len(subs)} envs in one; snapshot each of gym_sub_envs(env)")
+    return _gym_snapshot(subs[0])
 
 
 def restore(env: Any, state: dict, *, new_episode: bool = False):
@@ -73,10 +267,38 @@ def restore(env: Any, state: dict, *, new_episode: bool = False):
     ``new_episode=True`` restarts the episode step count (the time limit) at 0,
     so the restored state begins a full-length episode; the default keeps the
     stored count, for an exact replay."""
-    obs = snapshot_wrapper(env).restore(state, new_episode=new_episode)
+    if isinstance(env, gym.Env):
+        return _gym_restore(env, state, new_episode=new_episode)
+    subs = gym_sub_envs(env)
+    if len(subs) != 1:
+        raise SnapshotError(f"restore takes a single env, got {len(subs)} envs in one")
+    obs = _gym_restore(subs[0], state, new_episode=new_episode)
     base = env
     while isinstance(base, TransformedEnv):
         base = base.base_env
-    if isinstance(base, EnvBase):
-        return TensorDict(base.read_obs(obs), batch_size=base.batch_size)
-    return obs
+    return TensorDict(base.read_obs(obs), batch_size=base.batch_size)
+
+
+def encode_state(state: dict, out: torch.Tensor) -> torch.Tensor:
+    """Write a snapshot into the uint8 tensor ``out`` (its length is the capacity)."""
+    payload = pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL)
+    n = len(payload)
+    if n + _HEADER > out.numel():
+        raise ValueError(f"an env state of {n + _HEADER} bytes does not fit the {out.numel()} bytes reserved: "
+                         f"give EnvSnapshot(capacity=...) at least {n + _HEADER}")
+    out[:_HEADER] = torch.frombuffer(bytearray(n.to_bytes(_HEADER, "little")), dtype=torch.uint8)
+    out[_HEADER : _HEADER + n] = torch.frombuffer(bytearray(payload), dtype=torch.uint8)
+    return out
+
+
+def decode_state(data: torch.Tensor) -> dict:
+    """The snapshot :func:`encode_state` wrote into ``data``."""
+    flat = data.reshape(-1)
+    n = int.from_bytes(bytes(flat[:_HEADER].tolist()), "little")
+    if n == 0 or n + _HEADER > flat.numel():
+        raise ValueError("this tensor holds no encoded env state (was it written by EnvSnapshot?)")
+    return pickle.loads(flat[_HEADER : _HEADER + n].numpy().tobytes())
+
+
+def encoded_size(state: dict) -> int:
+    return len(pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL)) + _HEADER
