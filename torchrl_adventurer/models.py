@@ -7,8 +7,8 @@ from typing import NamedTuple
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModuleBase
 from torch import nn
-from torchrl.data import Composite
-from torchrl.modules import ActorValueOperator, ProbabilisticActor, TanhNormal
+from torchrl.data import Composite, OneHot
+from torchrl.modules import ActorValueOperator, OneHotCategorical, ProbabilisticActor, TanhNormal
 from torch.distributions import Categorical
 
 from .modules import make_dual_critic
@@ -18,7 +18,7 @@ __all__ = ["ActorCritic", "ImageTrunk", "make_models"]
 
 
 class ImageTrunk(nn.Module):
-    """Nature-DQN conv trunk on a uint8 ``[C, H, W]`` image (scaled by 1/255 here), channels-last.
+    """Nature-DQN conv trunk on a ``[C, H, W]`` image, uint8 (scaled by 1/255 here) or float in [0, 1], channels-last.
 
     The three conv layers are sized from the image (``conv_layers``): Mnih et
     al.'s 8/4, 4/2, 3/1 from 36 px up (84 x 84 Atari), 4/2, 4/2, 3/1 for 18-35 px
@@ -45,7 +45,9 @@ class ImageTrunk(nn.Module):
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         batch = pixels.shape[:-3]
-        x = pixels.reshape(-1, *pixels.shape[-3:]).float().div_(255.0)
+        x = pixels.reshape(-1, *pixels.shape[-3:]).float()
+        if pixels.dtype == torch.uint8:  # float frames (ToTensorImage's) are in [0, 1] already
+            x = x.div_(255.0)
         return self.net(x.contiguous(memory_format=torch.channels_last)).reshape(*batch, -1)
 
 
@@ -77,7 +79,7 @@ def make_models(observation_spec: Composite, action_spec, *, image_key: str | No
 
     ``image_key`` set (Atari, MiniGrid: ``"pixels"``): a shared conv trunk
     (:class:`ImageTrunk`, ``ActorValueOperator``) on that image, a categorical
-    policy. ``None`` (robotics): separate tanh MLPs on ``"observation"``, a
+    policy (one-hot actions for a ``OneHot`` action spec, indices otherwise). ``None`` (robotics): separate tanh MLPs on ``"observation"``, a
     TanhNormal policy over the [-1, 1] actions.
 
         >>> from torchrl.objectives import ClipPPOLoss
@@ -93,7 +95,9 @@ def make_models(observation_spec: Composite, action_spec, *, image_key: str | No
         common = TensorDictModule(trunk, in_keys=[image_key], out_keys=["hidden"])
         policy_head = TensorDictModule(_orthogonal(nn.Linear(trunk.out_features, n_actions), 0.01), in_keys=["hidden"], out_keys=["logits"])
         value_head = make_dual_critic(_orthogonal(nn.Linear(trunk.out_features, 2), 1.0), in_keys=["hidden"])
-        policy = ProbabilisticActor(policy_head, in_keys=["logits"], spec=action_spec, distribution_class=Categorical, return_log_prob=True)
+        # a one-hot action spec (GymEnv's default for Discrete spaces) gets one-hot actions, an index spec indices
+        dist = OneHotCategorical if isinstance(action_spec, OneHot) else Categorical
+        policy = ProbabilisticActor(policy_head, in_keys=["logits"], spec=action_spec, distribution_class=dist, return_log_prob=True)
         avo = ActorValueOperator(common, policy, value_head)
         return ActorCritic(avo.get_policy_operator(), avo.get_value_operator(), value_head)
     obs_dim = observation_spec["observation"].shape[-1]

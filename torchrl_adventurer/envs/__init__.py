@@ -1,11 +1,12 @@
 """Env transforms, the resettable premise's memory and snapshots, and env factories."""
 
+from .frames import AreaResize
 from .memory import EnvSnapshot, NoveltyMemory, ResetToNovelState
 from .novelty import IntrinsicRewardNorm, NoveltyTransform
 from .return_norm import IntrinsicReturnNorm
 from .snapshot import SnapshotError, restore, snapshot
 
 __all__ = [
-    "EnvSnapshot", "IntrinsicReturnNorm", "IntrinsicRewardNorm", "NoveltyMemory", "NoveltyTransform", "ResetToNovelState",
+    "AreaResize", "EnvSnapshot", "IntrinsicReturnNorm", "IntrinsicRewardNorm", "NoveltyMemory", "NoveltyTransform", "ResetToNovelState",
     "SnapshotError", "restore", "snapshot",
 ]

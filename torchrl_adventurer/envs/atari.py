@@ -12,7 +12,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-__all__ = ["ATARI_GAMES", "AtariFrames", "make_atari_gym", "area_resize_matrix"]
+from .frames import area_resize_matrix
+
+__all__ = ["ATARI_GAMES", "AtariFrames", "make_atari_gym"]
 
 ATARI_GAMES = {
     "montezuma": "ALE/MontezumaRevenge-v5",
@@ -38,17 +40,6 @@ MONTEZUMA_RAM_CELL = (3, 42, 43, 65)
 MONTEZUMA_KEY_BITS = 0x02 | 0x04 | 0x08 | 0x10
 MONTEZUMA_DEATH_COUNTDOWN = 55
 MONTEZUMA_LIVES = 58
-
-
-def area_resize_matrix(n_in: int, n_out: int) -> np.ndarray:
-    """``[n_out, n_in]`` matrix averaging input cells by overlap (OpenCV's INTER_AREA)."""
-    m = np.zeros((n_out, n_in), dtype=np.float32)
-    scale = n_in / n_out
-    for i in range(n_out):
-        lo, hi = i * scale, (i + 1) * scale
-        for j in range(int(np.floor(lo)), min(int(np.ceil(hi)), n_in)):
-            m[i, j] = min(hi, j + 1) - max(lo, j)
-    return m / m.sum(1, keepdims=True)
 
 
 class AtariFrames(gym.Wrapper):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import torch
@@ -66,6 +67,7 @@ class NoveltyTransform(Transform):
     ):
         if not isinstance(estimator, NoveltyEstimator):
             raise TypeError(f"NoveltyTransform needs a NoveltyEstimator, got {type(estimator).__name__}")
+        self._default_in_key = in_keys is None
         in_keys = _one_key(in_keys, "observation", "in_key", "NoveltyTransform")
         out_keys = _one_key(out_keys, "novelty", "out_key", "NoveltyTransform")
         super().__init__(in_keys=in_keys, out_keys=out_keys)
@@ -73,6 +75,24 @@ class NoveltyTransform(Transform):
             raise ValueError(f"last_frames must be positive, got {last_frames}")
         self.estimator = estimator
         self.last_frames = last_frames
+        self._checked_pid: int | None = None  # the process whose estimator copy was found fresh
+
+    def _check_process(self) -> None:
+        """Refuse to score with a stale copy of the estimator (see
+        :meth:`~torchrl_adventurer.novelty.NoveltyEstimator.stale_copy_reason`):
+        the trainer updates the original, in the process that trains it."""
+        pid = os.getpid()
+        if pid == self._checked_pid:
+            return
+        reason = self.estimator.stale_copy_reason()
+        if reason is not None:
+            raise RuntimeError(
+                f"NoveltyTransform is scoring in process {pid} with a private copy of the estimator ({reason}), so its "
+                "novelty would go stale as the trainer updates the original. Score in the process that trains the "
+                "estimator (put NoveltyTransform on the batched env, outside its workers, or score the collected batch "
+                "with transform(batch)), or call estimator.share_memory() and start the workers with fork"
+            )
+        self._checked_pid = pid
 
     def input_of(self, obs: torch.Tensor) -> torch.Tensor:
         """What the estimator reads of an observation: the newest ``last_frames``
@@ -84,6 +104,7 @@ class NoveltyTransform(Transform):
         return obs[..., -self.last_frames :, :, :]
 
     def _novelty(self, obs: torch.Tensor) -> torch.Tensor:
+        self._check_process()
         return self.estimator.score(self.input_of(obs)).unsqueeze(-1)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -92,13 +113,19 @@ class NoveltyTransform(Transform):
         return next_tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Score a collected batch, unless its states are scored already (the
+        env's own NoveltyTransform did it in the workers: as ``ClipPPOLoss``
+        keeps an ``advantage`` found in the batch, this keeps the novelty)."""
         key = self.in_keys[0]
         nested = ("next", *((key,) if isinstance(key, str) else key))
-        if nested in tensordict.keys(include_nested=True):
-            out = ("next", *((self.out_keys[0],) if isinstance(self.out_keys[0], str) else self.out_keys[0]))
-            tensordict.set(out, self._novelty(tensordict.get(nested)))
-        elif key in tensordict.keys(include_nested=True):
-            tensordict.set(self.out_keys[0], self._novelty(tensordict.get(key)))
+        out = ("next", *((self.out_keys[0],) if isinstance(self.out_keys[0], str) else self.out_keys[0]))
+        keys = tensordict.keys(include_nested=True)
+        if nested in keys:
+            if out not in keys:
+                tensordict.set(out, self._novelty(tensordict.get(nested)))
+        elif key in keys:
+            if self.out_keys[0] not in keys:
+                tensordict.set(self.out_keys[0], self._novelty(tensordict.get(key)))
         else:
             raise KeyError(f"NoveltyTransform: neither ('next', {key!r}) nor {key!r} is in the tensordict")
         return tensordict
@@ -110,8 +137,22 @@ class NoveltyTransform(Transform):
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         key = self.in_keys[0]
-        if key not in observation_spec.keys(True, True):
-            raise KeyError(f"NoveltyTransform: the env has no observation {key!r}; it has {list(observation_spec.keys(True, True))}")
+        keys = list(observation_spec.keys(True, True))
+        if key not in keys:
+            raise KeyError(f"NoveltyTransform: the env has no observation {key!r}; it has {keys}")
+        if self.out_keys[0] in keys:
+            raise KeyError(
+                f"NoveltyTransform would overwrite {self.out_keys[0]!r}, which the env or an earlier transform writes "
+                "already: give this one out_keys=[...] of its own"
+            )
+        if self._default_in_key and {"achieved_goal", "desired_goal"} <= set(keys):
+            raise ValueError(
+                "NoveltyTransform: this env is goal-conditioned (observation, achieved_goal, desired_goal), and the default "
+                "in_keys=['observation'] would score the robot state without the goals. Score all three: put "
+                "CatTensors(in_keys=['observation', 'achieved_goal', 'desired_goal'], out_key='observation_goal', "
+                "del_keys=False, sort=False) before it and pass in_keys=['observation_goal']; or pass in_keys=['observation'] to "
+                "score the robot state alone"
+            )
         spec = observation_spec[key]
         n = len(self.estimator.observation_shape)
         got = tuple(spec.shape[spec.ndim - n :])
@@ -178,6 +219,11 @@ class _RunningNorm(Transform):
         return tensordict_reset
 
     def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        if self.out_keys[0] in reward_spec.keys(True, True):
+            raise KeyError(
+                f"{type(self).__name__} would overwrite {self.out_keys[0]!r}, which the env or an earlier transform writes "
+                "already (TorchRL's RNDTransform writes 'intrinsic_reward' by default): give one of them other out_keys"
+            )
         ref = next(iter(reward_spec.values(True, True)), None)
         shape = ref.shape if ref is not None else (*self.parent.batch_size, 1)
         device = ref.device if ref is not None else None

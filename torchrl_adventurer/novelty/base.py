@@ -20,6 +20,7 @@ or a user fits any estimator in a few lines::
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 
@@ -130,6 +131,29 @@ class NoveltyEstimator(nn.Module):
             )
         self.observation_shape = shape
         self.obs_norm = RunningObsNorm(shape) if normalize_obs else None
+        self._home_pid = os.getpid()
+
+    def __setstate__(self, state):
+        super().__setstate__(state)
+        if os.getpid() != self._home_pid:
+            self._unpickled_in = os.getpid()  # sent to this process by value (a spawned worker's copy)
+
+    def stale_copy_reason(self) -> str | None:
+        """Why this estimator, in this process, may not follow the updates the
+        trainer makes to the original (``None``: it does).
+
+        In the process that built it, it is the original. A forked worker shares
+        it if its weights and normaliser are in shared memory
+        (``share_memory()`` before the fork). A worker started by ``spawn``
+        unpickles a copy of its own, even of shared weights (measured with
+        TorchRL 0.15's ``ParallelEnv``)."""
+        pid = os.getpid()
+        if pid == self._home_pid:
+            return None
+        if getattr(self, "_unpickled_in", None) == pid:
+            return "it was sent to this process by value: a spawned worker unpickles its own copy, even of shared weights"
+        private = [n for n, t in [*self.named_parameters(), *self.named_buffers()] if not t.is_shared()]
+        return f"{private[0]!r} is not in shared memory" if private else None
 
     @property
     def is_image(self) -> bool:
