@@ -82,7 +82,6 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--cleanrl-commits", default="", help="what was run, recorded in the JSON (e.g. 'ppo_atari_envpool 71eb95f, ppo_rnd_envpool 58318ec')")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
-    sys.path.insert(0, str(ROOT))
     d = Path(args.cleanrl_dir)
     res = {
         "settings": {"env": "MontezumaRevenge-v5", "num_envs": 16, "num_steps": 128, "iterations": args.iterations,

@@ -38,7 +38,6 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 METHODS = {
     "random": ["policy=random", "novelty=none"],
@@ -48,7 +47,7 @@ METHODS = {
     "adventurer_reset": ["novelty=bigan", "resettable=true"],
 }
 def final_metrics(env: str) -> tuple[str, ...]:
-    from torchrl_adventurer.training import exploration_metrics
+    from torchrl_adventurer.metrics import exploration_metrics
 
     return exploration_metrics(env)
 
@@ -67,7 +66,7 @@ def arm_args(method: str, intrinsic_norm: str) -> list[str]:
 
 def exported_metrics(env: str) -> tuple[str, ...]:
     """What :func:`export_run` keeps of a run: what ``aggregate`` and its curves read."""
-    from torchrl_adventurer.training import DIAGNOSTICS
+    from torchrl_adventurer.metrics import DIAGNOSTICS
 
     return (*final_metrics(env), *DIAGNOSTICS, "time/sps", "novelty/intrinsic_reward_mean")
 
@@ -98,7 +97,8 @@ def run_one(root: Path, env: str, method: str, seed: int, frames: int, extra: li
     ckpt = out / "checkpoint.pt"
     args = [f"env={env}", f"seed={seed}", f"total_frames={frames}", f"output_dir={out}", "progress=false", *arm_args(method, intrinsic_norm), *extra]
     if ckpt.is_file():
-        done = int(load_checkpoint(ckpt)["frames"])
+        saved = load_checkpoint(ckpt)
+        done = int(saved["counters"]["frames"] if "counters" in saved else saved["frames"])  # (the latter: before the Checkpointer)
         if done >= frames:
             if done_at is not None:
                 export_run(out, done_at, env)
@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))
     from torchrl_adventurer.plotting import plot_runs
-    from torchrl_adventurer.training import DIAGNOSTICS
+    from torchrl_adventurer.metrics import DIAGNOSTICS
 
     runs = [r for m in METHODS for r in _runs_at(root, args.env, m, args.at_frames)[0]]
     if runs:

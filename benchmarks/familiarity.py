@@ -31,17 +31,15 @@ import argparse
 import json
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from torchrl_adventurer.evaluation import room_frames  # noqa: E402
-from torchrl_adventurer.novelty import NoveltyTrainer, make_estimator  # noqa: E402
+from torchrl_adventurer.validation import room_frames
+from torchrl_adventurer.novelty import NoveltyTrainer, make_estimator
 
 SHAPE = (1, 84, 84)
 # names accepted by --estimators besides the registered ones: an older

@@ -30,7 +30,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 TASKS = ["multiroom", "doorkey16", "keycorridor_s3r3", "obstructedmaze_1dl"]
 ARMS = {"ppo": "novelty=none", "ppo_rnd": "novelty=rnd", "adventurer": "novelty=bigan"}

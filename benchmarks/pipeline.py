@@ -53,8 +53,9 @@ def _env_only_ale_vector(num_envs: int, batches: int, steps: int) -> dict:
 
 
 def _recipe(novelty: str, num_envs: int, batches: int, steps: int, env: str = "montezuma") -> dict:
-    sys.path.insert(0, str(ROOT / "recipes"))
-    import ppo_adventurer
+    from torchrl_adventurer import load_recipe
+
+    ppo_adventurer = load_recipe("ppo_adventurer")
 
     with tempfile.TemporaryDirectory() as out:
         ppo_adventurer.main([f"novelty={novelty}", f"env={env}", f"num_envs={num_envs}", f"rollout_steps={steps}", f"total_frames={num_envs * steps * batches}",

@@ -8,7 +8,7 @@ Train on all training images of label 0 plus n images of label i, score the
 test images of label i, plot mean novelty against n for each i, with the
 dashed reference (trained on label 0 only, tested on label 0). Without
 --data-dir it runs on a generated 10-class 32 x 32 dataset
-(``torchrl_adventurer.evaluation.synthetic_images``), so it works offline.
+(``torchrl_adventurer.validation.synthetic_images``), so it works offline.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_adventurer.evaluation import cifar_protocol, load_cifar10, synthetic_images
+from torchrl_adventurer.validation import cifar_protocol, load_cifar10, synthetic_images
 from torchrl_adventurer.novelty import make_estimator
 
 

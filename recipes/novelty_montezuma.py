@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchrl_adventurer.evaluation import room_frames, two_room_protocol
+from torchrl_adventurer.validation import room_frames, two_room_protocol
 from torchrl_adventurer.novelty import make_estimator
 
 ESTIMATORS = {

@@ -10,7 +10,7 @@ def _seed():
 @pytest.fixture(scope="session")
 def atari_frames():
     """Random-play frames made with ale-py: Montezuma (train / held out) and Breakout."""
-    from torchrl_adventurer.evaluation import random_play_frames
+    from torchrl_adventurer.validation import random_play_frames
 
     montezuma = random_play_frames("montezuma", 3000, seed=0)
     other = random_play_frames("breakout", 1000, seed=1)
@@ -24,6 +24,6 @@ def gravitar_frames():
     900-1000, and a planet's surface in between), so a held-out half shows
     nothing the other half lacks; with seed 1 the first 500 frames are all
     overview and the second half mostly planet."""
-    from torchrl_adventurer.evaluation import random_play_frames
+    from torchrl_adventurer.validation import random_play_frames
 
     return random_play_frames("gravitar", 1000, seed=2)

@@ -8,7 +8,7 @@ from torchrl.envs.utils import check_env_specs
 from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
 
 from torchrl_adventurer.envs import IntrinsicReturnNorm, NoveltyTransform
-from torchrl_adventurer.evaluation import auroc
+from torchrl_adventurer.validation import auroc
 from torchrl_adventurer.novelty import GAEXNovelty, NoveltyTrainer, RNDNovelty, VAENovelty, estimator_names, make_estimator
 
 NAMES = ["bigan", "bigan_lg", "bigan_ld", "rnd", "vae", "gaex"]

@@ -2,7 +2,7 @@
 
 import torch
 
-from torchrl_adventurer.evaluation import auroc
+from torchrl_adventurer.validation import auroc
 from torchrl_adventurer.novelty import BiGANNovelty, NoveltyTrainer
 
 STEPS, BATCH = 200, 64

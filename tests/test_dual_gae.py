@@ -51,7 +51,7 @@ def test_keyed_module_runs_value_network_and_feeds_clip_ppo_loss():
     from torchrl.modules import ProbabilisticActor, TanhNormal
     from torchrl.objectives import ClipPPOLoss
 
-    from torchrl_adventurer.modules import make_dual_critic
+    from torchrl_adventurer.models import make_dual_critic
 
     N, T, D = 2, 16, 5
     critic = make_dual_critic(torch.nn.Linear(D, 2), ["observation"])
@@ -85,7 +85,7 @@ def test_shifted_next_values_equal_the_full_pass_on_a_collector_batch():
     from torchrl.collectors import Collector
     from torchrl.envs import GymEnv, SerialEnv, StepCounter, TransformedEnv
 
-    from torchrl_adventurer.modules import make_dual_critic
+    from torchrl_adventurer.models import make_dual_critic
 
     env = TransformedEnv(SerialEnv(2, lambda: GymEnv("Pendulum-v1")), StepCounter(max_steps=7))  # truncations inside the batch
     collector = Collector(env, None, frames_per_batch=2 * 20, total_frames=2 * 20)
@@ -110,7 +110,7 @@ def _ppo_setup(N=2, T=16, D=5, seed=0):
     from torchrl.modules import ProbabilisticActor, TanhNormal
     from torchrl.objectives import ClipPPOLoss
 
-    from torchrl_adventurer.modules import make_dual_critic
+    from torchrl_adventurer.models import make_dual_critic
 
     torch.manual_seed(seed)
     critic = make_dual_critic(torch.nn.Linear(D, 2), ["observation"])

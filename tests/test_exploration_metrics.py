@@ -9,7 +9,7 @@ from tensordict import TensorDict
 
 from torchrl_adventurer.envs.atari import make_atari_gym
 from torchrl_adventurer.envs.factory import make_env
-from torchrl_adventurer.training import CELL_BIN, ExplorationMetrics
+from torchrl_adventurer.metrics import CELL_BIN, ExplorationMetrics
 
 DATA = Path(__file__).resolve().parent / "data"
 

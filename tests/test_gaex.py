@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from torchrl_adventurer.evaluation import auroc
+from torchrl_adventurer.validation import auroc
 from torchrl_adventurer.novelty import GAEXNovelty, NoveltyTrainer, make_estimator
 
 

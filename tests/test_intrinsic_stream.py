@@ -9,12 +9,14 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import Compose, SignTransform, TransformedEnv
 
+from torchrl_adventurer import load_recipe
 from torchrl_adventurer.config import parse_overrides
 from torchrl_adventurer.envs import IntrinsicReturnNorm, IntrinsicRewardNorm, NoveltyTransform
 from torchrl_adventurer.envs.factory import make_env, make_single_env
 from torchrl_adventurer.envs.memory import EnvSnapshot, NoveltyMemory, ResetToNovelState
 from torchrl_adventurer.novelty import NoveltyEstimator, NoveltyTrainer, make_estimator
-from torchrl_adventurer.training import make_novelty, warm_up_normalizer
+from torchrl_adventurer.collection import make_novelty, warm_up_normalizer
+from torchrl_adventurer.envs.factory import task_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -61,15 +63,15 @@ def test_update_rejects_bad_schedules():
 
 # -------------------------------------------------------------------- warm-up
 def test_warm_up_fills_the_normalizer_before_anything_is_scored():
-    cfg = parse_overrides(["env=fetch_pick_and_place", "num_envs=2", "rollout_steps=16", "obs_norm_warmup=40", 'extra={"hidden": 16, "latent_dim": 4}'])
-    env = make_env(cfg.env, num_envs=1)
-    novelty = make_novelty(cfg, env)
+    task = task_spec("fetch_pick_and_place")
+    env = make_env("fetch_pick_and_place", num_envs=1)
+    novelty = make_novelty("bigan", env.observation_spec, task, hidden=16, latent_dim=4)
     assert novelty.estimator.obs_norm.count == 0
-    n = warm_up_normalizer(cfg, novelty)
+    n = warm_up_normalizer(novelty, make_env("fetch_pick_and_place", num_envs=2, seed=50), steps_per_env=40, rollout_steps=16)
     assert n >= 2 * 40 and novelty.estimator.obs_norm.count == n
     assert novelty.estimator.obs_norm.var.sum() > 0
-    cfg0 = parse_overrides(["env=fetch_pick_and_place", "obs_norm_warmup=0"])
-    assert warm_up_normalizer(cfg0, make_novelty(cfg0, env)) == 0
+    fresh = make_novelty("bigan", env.observation_spec, task, hidden=16, latent_dim=4)
+    assert warm_up_normalizer(fresh, make_env("fetch_pick_and_place", num_envs=2), steps_per_env=0) == 0
 
 
 def test_recipe_scores_no_batch_before_the_normalizer_has_data(tmp_path, monkeypatch):
@@ -81,11 +83,9 @@ def test_recipe_scores_no_batch_before_the_normalizer_has_data(tmp_path, monkeyp
         return original(self, obs)
 
     monkeypatch.setattr(NoveltyEstimator, "score", spy)
-    spec = importlib.util.spec_from_file_location("ppo_adventurer", ROOT / "recipes" / "ppo_adventurer.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_recipe("ppo_adventurer")
     out = mod.main(["env=fetch_pick_and_place", "num_envs=2", "rollout_steps=32", "num_minibatches=2", "ppo_epochs=1", "progress=false", "eval_every=0",
-                    "total_frames=128", "obs_norm_warmup=32", f"output_dir={tmp_path}", 'extra={"hidden": 16, "latent_dim": 4}'])
+                    "total_frames=128", "obs_norm_warmup=32", f"output_dir={tmp_path}", 'novelty_kwargs={"hidden": 16, "latent_dim": 4}'])
     assert counts and min(counts) >= 64
     assert (out / "csv" / "scalars" / "time" / "warmup_frames.csv").read_text().startswith("64,64")
     for name in ("familiarity", "familiarity_drop", "steps"):
@@ -200,9 +200,7 @@ def test_memory_leaves_out_states_just_before_a_life_is_lost(delay):
 
 
 def test_random_arm_trains_nothing_and_logs_the_exploration_metrics(tmp_path):
-    spec = importlib.util.spec_from_file_location("ppo_adventurer", ROOT / "recipes" / "ppo_adventurer.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_recipe("ppo_adventurer")
     out = mod.main(["env=montezuma", "policy=random", "novelty=none", "num_envs=2", "rollout_steps=32", "progress=false", "eval_every=0", "total_frames=128", f"output_dir={tmp_path}"])
     scalars = out / "csv" / "scalars"
     assert (scalars / "train" / "binned_cells.csv").is_file() and not (scalars / "train" / "loss_objective.csv").exists()

@@ -86,7 +86,7 @@ def test_state_dict_round_trip_keeps_scores_and_normaliser():
 
 
 def test_trainer_fits_vector_data_and_separates_an_outlier_set():
-    from torchrl_adventurer.evaluation import auroc
+    from torchrl_adventurer.validation import auroc
 
     torch.manual_seed(0)
     basis = torch.randn(2, 16)

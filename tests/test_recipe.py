@@ -7,23 +7,23 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchrl_adventurer import load_recipe
 from torchrl_adventurer.checkpoint import load_checkpoint
 from torchrl_adventurer.config import parse_overrides
 from torchrl_adventurer.envs.factory import ENV_NAMES, make_env, task_spec
 from torchrl_adventurer.models import make_models
 from torchrl_adventurer.novelty import NoveltyTrainer
-from torchrl_adventurer.training import estimator_input, make_collector, make_novelty
+import functools
+
+from torchrl_adventurer.collection import make_collector, make_novelty, make_worker_env
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["num_envs=2", "rollout_steps=32", "num_minibatches=2", "ppo_epochs=1", "progress=false", "novelty_minibatches=2", "obs_norm_warmup=16"]
-SMALL_NETS = 'extra={"latent_dim": 8, "hidden": 32, "channels": [8, 8, 8]}'
+SMALL_NETS = 'novelty_kwargs={"latent_dim": 8, "hidden": 32, "channels": [8, 8, 8]}'
 
 
 def _recipe():
-    spec = importlib.util.spec_from_file_location("ppo_adventurer", ROOT / "recipes" / "ppo_adventurer.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_recipe("ppo_adventurer")
 
 
 def _run(tmp_path, *args):
@@ -38,7 +38,7 @@ def test_recipe_runs_on_every_env(env, tmp_path):
     assert len(returns) == 2  # two batches of 64 frames
     assert json.loads((out / "config.json").read_text())["env"] == env
     ckpt = load_checkpoint(out / "checkpoint.pt")
-    assert ckpt["frames"] == 128 and "estimator" in ckpt
+    assert ckpt["counters"]["frames"] == 128 and "estimator" in ckpt["parts"]
 
 
 def test_plain_ppo_and_resume_continue_the_curves(tmp_path):
@@ -50,7 +50,7 @@ def test_plain_ppo_and_resume_continue_the_curves(tmp_path):
     assert [r.split(",")[0] for r in sps.read_text().splitlines()] == ["64", "128"]
     _run(tmp_path, "env=fetch_pick_and_place", "novelty=none", "total_frames=256", f"resume={out / 'checkpoint.pt'}")
     assert [r.split(",")[0] for r in sps.read_text().splitlines()] == ["64", "128", "192", "256"]
-    assert load_checkpoint(out / "checkpoint.pt")["frames"] == 256
+    assert load_checkpoint(out / "checkpoint.pt")["counters"]["frames"] == 256
     with pytest.raises(ValueError, match="already"):
         _run(tmp_path, "env=fetch_pick_and_place", "novelty=none", "total_frames=256", f"resume={out / 'checkpoint.pt'}")
 
@@ -68,7 +68,7 @@ def test_plot_curves_script_draws_several_runs(tmp_path):
 
 def test_multi_collector_recipe_runs(tmp_path):
     out = _run(tmp_path, "env=montezuma", "collector=multi", "num_workers=2", "total_frames=128")
-    assert load_checkpoint(out / "checkpoint.pt")["frames"] == 128
+    assert load_checkpoint(out / "checkpoint.pt")["counters"]["frames"] == 128
 
 
 def _log_prob(actor, batch):
@@ -80,15 +80,17 @@ def test_multi_collector_workers_use_the_trainers_estimator_and_policy(tmp_path)
     cfg = parse_overrides([*TINY, "env=montezuma", "collector=multi", "num_workers=2", "total_frames=192", SMALL_NETS])
     env = make_env(cfg.env)
     actor = make_models(env.observation_spec, env.action_spec, image_key="pixels").actor
-    novelty = make_novelty(cfg, env)
+    novelty = make_novelty(cfg.novelty, env.observation_spec, task_spec(cfg.env), **cfg.estimator_kwargs())
     trainer = NoveltyTrainer(novelty.estimator)
-    collector = make_collector(cfg, actor, novelty, total_frames=cfg.total_frames)
+    env_fn = functools.partial(make_worker_env, name=cfg.env, num_envs=1, novelty=novelty)
+    collector = make_collector(env_fn, actor, frames_per_batch=cfg.frames_per_batch, total_frames=cfg.total_frames, num_workers=2, novelty=novelty)
     try:
         for i, batch in enumerate(collector):
-            states = estimator_input(novelty, batch)
-            torch.testing.assert_close(batch["next", "novelty"].squeeze(-1), novelty.estimator.score(states), rtol=1e-4, atol=1e-5)
+            assert batch.shape == (2, 32)  # one env per worker, still laid out [num_envs, T]
+            states = novelty.visited_states(batch)
+            torch.testing.assert_close(batch["next", "novelty"].reshape(-1), novelty.estimator.score(states), rtol=1e-4, atol=1e-5)
             before = novelty.estimator.score(states)
-            trainer.step(states.reshape(-1, 1, 84, 84))  # the trainer's update, in the main process
+            trainer.step(states)  # the trainer's update, in the main process
             assert not torch.allclose(before, novelty.estimator.score(states))  # it changed the scores
             # the batch was collected with the trainer's latest policy weights
             torch.testing.assert_close(batch["action_log_prob"], _log_prob(actor, batch), rtol=1e-4, atol=1e-4)
@@ -113,19 +115,30 @@ def test_bad_config_values_raise_clear_errors():
         parse_overrides(["collector=multi", "num_envs=3", "num_workers=2"])
     with pytest.raises(FileNotFoundError):
         load_checkpoint("/nonexistent/checkpoint.pt")
+    with pytest.raises(ValueError, match="'extra' is now 'novelty_kwargs'"):
+        parse_overrides(['extra={"latent_dim": 8}'])
+    assert parse_overrides(["layout_seed=none", "max_episode_steps=none"]).layout_seed is None
+    with pytest.raises(ValueError, match="layout_seed must be >= 0, or none"):
+        parse_overrides(["layout_seed=-1"])
+
+
+def test_a_checkpoint_of_another_task_is_refused_naming_the_difference(tmp_path):
+    out = _run(tmp_path / "mz", "env=montezuma", "total_frames=64")
+    with pytest.raises(ValueError, match="does not fit this run: env is 'montezuma' there, 'fetch_pick_and_place' here; observation_shape is"):
+        _run(tmp_path / "fetch", "env=fetch_pick_and_place", "total_frames=128", f"resume={out / 'checkpoint.pt'}")
 
 
 @pytest.mark.parametrize("novelty", ["bigan_lg", "bigan_ld", "rnd", "vae", "gaex"])
 def test_recipe_swaps_estimators_by_name(novelty, tmp_path):
     out = _run(tmp_path, "env=montezuma", f"novelty={novelty}", "total_frames=128")
     ckpt = load_checkpoint(out / "checkpoint.pt")
-    assert ckpt["config"]["novelty"] == novelty and ckpt["frames"] == 128
+    assert ckpt["run"]["novelty"] == novelty and ckpt["counters"]["frames"] == 128
     assert (out / "csv" / "scalars" / "novelty" / "mean.csv").is_file()
 
 
 def test_recipe_with_rnd_reward_normalisation(tmp_path):
     out = _run(tmp_path, "env=fetch_pick_and_place", "novelty=rnd", "intrinsic_norm=rnd", "total_frames=128")
-    assert "filter_state" in load_checkpoint(out / "checkpoint.pt")["reward_norm"]
+    assert "filter_state" in load_checkpoint(out / "checkpoint.pt")["parts"]["reward_norm"]
 
 
 @pytest.mark.parametrize("env, collector", [("fetch_pick_and_place", "single"), ("montezuma", "multi")])
@@ -150,8 +163,9 @@ def test_recipe_command_line_help_and_bad_keys():
     root = Path(__file__).resolve().parents[1]
     out = subprocess.run([*script, "--help"], cwd=root, capture_output=True, text=True)
     assert out.returncode == 0
-    listed = {line.split("=", 1)[0].strip() for line in out.stdout.splitlines()[1:]}
+    listed = {line.split("=", 1)[0].strip() for line in out.stdout.splitlines()[1:] if line.startswith("  ")}
     assert listed == {f.name for f in dataclasses.fields(PPOConfig)}
+    assert [line for line in out.stdout.splitlines() if not line.startswith(" ")][1:] == ["env:", "collector:", "novelty:", "ppo:", "logging:"]
     assert "  policy='ppo'  (ppo | random)  ``random``: a uniform-random policy" in out.stdout  # default, type and doc
     bad = subprocess.run([*script, "evn=montezuma"], cwd=root, capture_output=True, text=True)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr

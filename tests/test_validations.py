@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_adventurer.evaluation import histogram_kl, synthetic_images
+from torchrl_adventurer.validation import histogram_kl, synthetic_images
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,7 +64,7 @@ def test_load_cifar10_reads_the_python_batches(tmp_path):
     import numpy as np
     import pytest
 
-    from torchrl_adventurer.evaluation import load_cifar10
+    from torchrl_adventurer.validation import load_cifar10
 
     root = tmp_path / "cifar-10-batches-py"
     root.mkdir()

@@ -5,11 +5,12 @@ from __future__ import annotations
 import os
 import random
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-__all__ = ["save_checkpoint", "load_checkpoint", "rng_state", "set_rng_state"]
+__all__ = ["Checkpointer", "load_checkpoint", "rng_state", "save_checkpoint", "set_rng_state", "truncate_csv_logs"]
 
 
 def rng_state() -> dict:
@@ -51,3 +52,70 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # a truncated or foreign file: say so, never unpickle code
         raise RuntimeError(f"cannot load checkpoint {path} with weights_only=True: {e}") from e
+
+
+class Checkpointer:
+    """A run's stateful parts, saved and loaded together.
+
+    ``parts`` maps names to objects with ``state_dict`` / ``load_state_dict``
+    (modules, optimisers, normalisers, metrics). ``run`` says what a
+    checkpoint must have been written by to fit this run (env, estimator,
+    observation shape): :meth:`load` compares it before it loads anything, and
+    names each difference, instead of failing on a ``state_dict`` key dump.
+    Saves are atomic and load with ``weights_only=True``
+    (:func:`save_checkpoint`, :func:`load_checkpoint`), with the RNG states.
+
+    >>> import tempfile, torch
+    >>> net = torch.nn.Linear(2, 2)
+    >>> path = Path(tempfile.mkdtemp()) / "ckpt.pt"
+    >>> _ = Checkpointer(path, {"net": net}, run={"env": "montezuma"}).save(frames=128)
+    >>> Checkpointer(path, {"net": net}, run={"env": "montezuma"}).load(path)
+    {'frames': 128}
+    >>> Checkpointer(path, {"net": net}, run={"env": "fetch_pick_and_place"}).load(path)
+    Traceback (most recent call last):
+    ...
+    ValueError: checkpoint ... does not fit this run: env is 'montezuma' there, 'fetch_pick_and_place' here
+    """
+
+    def __init__(self, path: str | os.PathLike, parts: dict[str, Any], *, run: dict[str, Any]):
+        for name, part in parts.items():
+            if not (hasattr(part, "state_dict") and hasattr(part, "load_state_dict")):
+                raise TypeError(f"checkpoint part {name!r} ({type(part).__name__}) has no state_dict / load_state_dict")
+        self.path = Path(path)
+        self.parts = dict(parts)
+        self.run = {k: _plain(v) for k, v in run.items()}
+
+    def save(self, **counters) -> Path:
+        """Write every part, ``counters`` (frames, iteration, ...), the RNG states and ``run``."""
+        state = {"parts": {n: p.state_dict() for n, p in self.parts.items()}, "counters": counters, "run": self.run, "rng": rng_state()}
+        return save_checkpoint(state, self.path)
+
+    def load(self, path: str | os.PathLike) -> dict:
+        """Check that the checkpoint at ``path`` fits this run, load every part
+        and the RNG states; returns the saved counters."""
+        ckpt = load_checkpoint(path)
+        if "parts" not in ckpt or "run" not in ckpt:
+            raise ValueError(f"checkpoint {path} was written by an older torchrl-adventurer (no 'parts' / 'run'); start the run afresh")
+        diffs = [f"{k} is {ckpt['run'].get(k)!r} there, {v!r} here" for k, v in self.run.items() if ckpt["run"].get(k) != v]
+        if diffs:
+            raise ValueError(f"checkpoint {path} does not fit this run: " + "; ".join(diffs))
+        missing = [n for n in self.parts if n not in ckpt["parts"]]
+        if missing:
+            raise ValueError(f"checkpoint {path} holds no {', '.join(missing)} (it has {', '.join(ckpt['parts'])})")
+        for name, part in self.parts.items():
+            part.load_state_dict(ckpt["parts"][name])
+        set_rng_state(ckpt["rng"])
+        return dict(ckpt["counters"])
+
+
+def _plain(value):
+    """Lists for tuples, so a value compares equal after a save / load round trip."""
+    return [_plain(v) for v in value] if isinstance(value, (tuple, list)) else value
+
+
+def truncate_csv_logs(run_dir: str | os.PathLike, last_step: int) -> None:
+    """Drop the CSV logger's rows logged after ``last_step`` (the checkpoint a
+    run resumes from), so a resumed run logs no step twice."""
+    for f in (Path(run_dir) / "csv" / "scalars").rglob("*.csv"):
+        rows = [r for r in f.read_text().splitlines() if r and float(r.split(",")[0]) <= last_step]
+        f.write_text("".join(r + "\n" for r in rows))

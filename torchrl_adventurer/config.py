@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
 import typing
 from dataclasses import dataclass, field
 from typing import Literal
@@ -11,25 +12,49 @@ from typing import Literal
 __all__ = ["PPOConfig", "parse_overrides"]
 
 
+#: the config's key groups, in the order ``--help`` prints them
+GROUPS = {
+    "env": ("env", "layout_seed", "sticky_prob", "max_episode_steps", "clip_reward", "seed"),
+    "collector": ("policy", "total_frames", "num_envs", "rollout_steps", "collector", "vector_env", "num_workers", "device"),
+    "novelty": ("novelty", "novelty_kwargs", "alpha", "beta", "gamma_int", "episodic_intrinsic", "intrinsic_norm",
+                "intrinsic_norm_decay", "novelty_epochs", "novelty_fraction", "novelty_minibatches", "obs_norm_warmup",
+                "resettable", "memory_size", "memory_weighting"),
+    "ppo": ("lr", "gamma_ext", "lmbda", "ppo_epochs", "num_minibatches", "clip_epsilon", "entropy_coef", "critic_coef", "max_grad_norm"),
+    "logging": ("output_dir", "logger", "progress", "eval_every", "eval_max_steps", "checkpoint_every", "resume"),
+}
+
+#: keys renamed since earlier versions, for a clear error
+RENAMED = {"extra": "novelty_kwargs"}
+
+
 @dataclass
 class PPOConfig:
-    """PPO + novelty recipe settings. Sources: the paper (alpha, beta), RND
-    (Burda et al. 2018: discounts, two critics, 25 % estimator sub-sample),
-    CleanRL's ``ppo_atari`` / ``ppo_continuous_action`` (PPO numbers)."""
+    """PPO + novelty recipe settings, in the groups of :data:`GROUPS`. Sources:
+    the paper (alpha, beta), RND (Burda et al. 2018: discounts, two critics,
+    25 % estimator sub-sample), CleanRL's ``ppo_atari`` /
+    ``ppo_continuous_action`` (PPO numbers). Optional settings are ``None``
+    (``key=none`` on the command line)."""
 
+    # ---- env
     env: str = "montezuma"
     """task: montezuma, gravitar, solaris, fetch_pick_and_place,
     hand_manipulate_block, or a MiniGrid task (multiroom, doorkey16,
     keycorridor_s3r3, obstructedmaze_1dl, doorkey8)"""
-    layout_seed: int = 1
+    layout_seed: int | None = 1
     """MiniGrid: every episode on the layout of this seed (the singleton
-    setting); -1, a new layout every episode (procedural)"""
-    novelty: str = "bigan"
-    """novelty estimator by registry name, or ``none`` for plain PPO"""
+    setting); none, a new layout every episode (procedural)"""
+    sticky_prob: float = 0.25
+    """Atari sticky-action probability (Machado et al. 2018)"""
+    max_episode_steps: int | None = None
+    """episode cap in agent steps; none: the env's default (Atari 4500, Fetch 50, Hand 100)"""
+    clip_reward: bool = True
+    """sign-clip the extrinsic reward PPO (and Eq. 5's mu(r_e)) sees on Atari,
+    as RND and CleanRL do; ``train/episode_return`` stays the game score"""
+    seed: int = 0
+    # ---- collector
     policy: Literal["ppo", "random"] = "ppo"
     """``random``: a uniform-random policy that trains nothing (the exploration
     benchmark's floor; needs ``novelty=none``)"""
-    seed: int = 0
     total_frames: int = 65_536
     """env steps to collect (agent steps; Atari frameskip 4 inside)"""
     num_envs: int = 8
@@ -40,29 +65,28 @@ class PPOConfig:
     """``single``: one Collector; ``multi``: MultiSyncCollector with ``num_workers`` processes"""
     vector_env: bool = True
     """step each collector's envs in one gymnasium ``SyncVectorEnv`` (the same
-    rollouts as a ``SerialEnv``, faster; ``resettable=true`` always uses the
-    ``SerialEnv``, whose envs it restores one by one)"""
+    rollouts as a ``SerialEnv``, faster)"""
     num_workers: int = 2
     device: str = "cpu"
     """cpu or cuda (models and updates; envs stay on CPU)"""
     # ---- novelty / intrinsic reward
+    novelty: str = "bigan"
+    """novelty estimator by registry name, or ``none`` for plain PPO"""
+    novelty_kwargs: dict = field(default_factory=dict)
+    """estimator keyword arguments, e.g. ``novelty_kwargs={"latent_dim":32}`` (JSON)"""
     alpha: float = 0.9
     """weight of L_G in B(s) (Eq. 4, the paper)"""
     beta: float = 0.3
     """weight of the intrinsic advantage (the paper)"""
-    gamma_ext: float = 0.999
     gamma_int: float = 0.99
     episodic_intrinsic: bool = False
     intrinsic_norm: Literal["eq5", "rnd"] = "eq5"
     """``eq5``: the paper's (B - mu(B) + mu(r_e)) / sigma(B) over every step so
     far; ``rnd``: B / running std of the discounted intrinsic return (RND). Any
     estimator takes either."""
-    intrinsic_norm_decay: float = 0.0
-    """window of the normaliser's statistics: 0, all-time (the paper's and
+    intrinsic_norm_decay: float | None = None
+    """window of the normaliser's statistics: none, all-time (the paper's and
     RND's); in (0, 1), each batch multiplies the weight of the past by it"""
-    clip_reward: bool = True
-    """sign-clip the extrinsic reward PPO (and Eq. 5's mu(r_e)) sees on Atari,
-    as RND and CleanRL do; ``train/episode_return`` stays the game score"""
     novelty_epochs: int = 4
     """passes over a fresh ``novelty_fraction`` of each batch
     (``NoveltyTrainer.update``); with the defaults, 16 steps of 64 per
@@ -76,42 +100,35 @@ class PPOConfig:
     before the first scored batch (RND / CleanRL: 50 x 128); not counted in
     ``total_frames``. 0: no warm-up (the first batch is then scored on raw
     inputs)"""
+    resettable: bool = False
+    """the resettable premise (Appendix A): start episodes from the most novel
+    states of the previous epoch (one epoch = one batch)"""
+    memory_size: int = 64
+    """K, states kept per epoch and collector process"""
+    memory_weighting: Literal["uniform", "novelty"] = "uniform"
     # ---- PPO (CleanRL ppo_atari defaults)
     lr: float = 2.5e-4
+    gamma_ext: float = 0.999
+    lmbda: float = 0.95
     ppo_epochs: int = 4
     num_minibatches: int = 4
     clip_epsilon: float = 0.1
     entropy_coef: float = 0.01
     critic_coef: float = 0.5
     max_grad_norm: float = 0.5
-    lmbda: float = 0.95
-    # ---- env
-    sticky_prob: float = 0.25
-    """Atari sticky-action probability (Machado et al. 2018)"""
-    max_episode_steps: int = 0
-    """episode cap in agent steps; 0: the env's default (Atari 4500, Fetch 50, Hand 100)"""
-    # ---- resettable premise (Appendix A)
-    resettable: bool = False
-    """start episodes from the most novel states of the previous epoch (one epoch = one batch)"""
-    memory_size: int = 64
-    """K, states kept per epoch and collector process"""
-    memory_weighting: Literal["uniform", "novelty"] = "uniform"
-    # ---- evaluation
+    # ---- logging, evaluation, checkpoints
+    output_dir: str = "runs/adventurer"
+    logger: Literal["csv", "tensorboard", "wandb"] = "csv"
+    progress: bool = True
+    """tqdm progress bar over frames"""
     eval_every: int = 10
     """iterations between evaluation episodes (deterministic policy); 0: never"""
     eval_max_steps: int = 1000
     """step cap of an evaluation episode"""
-    # ---- output
-    output_dir: str = "runs/adventurer"
-    resume: str = ""
-    """path of a checkpoint to continue from"""
     checkpoint_every: int = 10
     """iterations between checkpoints (and one at the end)"""
-    logger: Literal["csv", "tensorboard", "wandb"] = "csv"
-    progress: bool = True
-    """tqdm progress bar over frames"""
-    extra: dict = field(default_factory=dict)
-    """estimator keyword arguments, e.g. ``extra={"latent_dim":32}`` (JSON)"""
+    resume: str | None = None
+    """path of a checkpoint to continue from"""
 
     def __post_init__(self):
         self.validate()
@@ -133,10 +150,14 @@ class PPOConfig:
                 errs.append(f"{name} must lie in [0, 1], got {getattr(self, name)}")
         if not 0.0 < self.novelty_fraction <= 1.0:
             errs.append(f"novelty_fraction must lie in (0, 1], got {self.novelty_fraction}")
-        if self.beta < 0 or self.lr <= 0 or self.max_episode_steps < 0:
-            errs.append("beta must be >= 0, lr > 0 and max_episode_steps >= 0")
-        if not 0.0 <= self.intrinsic_norm_decay < 1.0:
-            errs.append(f"intrinsic_norm_decay must lie in [0, 1) (0: all-time statistics), got {self.intrinsic_norm_decay}")
+        if self.beta < 0 or self.lr <= 0:
+            errs.append("beta must be >= 0 and lr > 0")
+        if self.max_episode_steps is not None and self.max_episode_steps <= 0:
+            errs.append(f"max_episode_steps must be positive or none (the env's default), got {self.max_episode_steps}")
+        if self.layout_seed is not None and self.layout_seed < 0:
+            errs.append(f"layout_seed must be >= 0, or none for a new layout every episode, got {self.layout_seed}")
+        if self.intrinsic_norm_decay is not None and not 0.0 < self.intrinsic_norm_decay < 1.0:
+            errs.append(f"intrinsic_norm_decay must lie in (0, 1), or be none (all-time statistics), got {self.intrinsic_norm_decay}")
         if self.obs_norm_warmup < 0:
             errs.append(f"obs_norm_warmup must be >= 0, got {self.obs_norm_warmup}")
         if self.policy == "random" and (self.novelty != "none" or self.resettable):
@@ -155,17 +176,26 @@ class PPOConfig:
             raise ValueError("bad config: " + "; ".join(errs))
 
     @property
-    def layout(self) -> int | None:
-        """``layout_seed`` as the env factory takes it (``None``: procedural)."""
-        return None if self.layout_seed < 0 else self.layout_seed
-
-    @property
     def frames_per_batch(self) -> int:
         return self.num_envs * self.rollout_steps
+
+    def env_kwargs(self) -> dict:
+        """What ``make_single_env`` / ``make_env`` take from this config."""
+        return dict(sticky_prob=self.sticky_prob, max_episode_steps=self.max_episode_steps, layout_seed=self.layout_seed)
+
+    def estimator_kwargs(self) -> dict:
+        """What ``make_estimator`` takes: ``novelty_kwargs``, and alpha for the BiGAN."""
+        return {**({"alpha": self.alpha} if self.novelty == "bigan" else {}), **self.novelty_kwargs}
 
 
 def _convert(name: str, tp, raw: str):
     origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType) and type(None) in args:
+        if raw.lower() in ("none", "null", ""):
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _convert(name, inner, raw)
     if origin is Literal:
         if raw not in typing.get_args(tp):
             raise ValueError(f"{name}={raw!r}: choose one of {', '.join(typing.get_args(tp))}")
@@ -202,6 +232,8 @@ def parse_overrides(args: list[str], base: PPOConfig | None = None) -> PPOConfig
         if "=" not in arg:
             raise ValueError(f"argument {arg!r} is not key=value")
         key, raw = arg.split("=", 1)
+        if key in RENAMED:
+            raise ValueError(f"config key {key!r} is now {RENAMED[key]!r}")
         if key not in hints:
             raise ValueError(f"unknown config key {key!r}; known keys: {', '.join(hints)}")
         try:
@@ -225,11 +257,20 @@ def config_help() -> str:
             docs[node.target.id] = " ".join(str(nxt.value.value).split())
     hints = typing.get_type_hints(PPOConfig)
     default = PPOConfig()
-    lines = ["key=value overrides of torchrl_adventurer.config.PPOConfig:"]
-    for f in dataclasses.fields(PPOConfig):
-        tp = hints[f.name]
-        kind = " | ".join(map(str, typing.get_args(tp))) if typing.get_origin(tp) is Literal else getattr(tp, "__name__", str(tp))
-        lines.append(f"  {f.name}={getattr(default, f.name)!r}  ({kind})" + (f"  {docs[f.name]}" if f.name in docs else ""))
+    lines = ["key=value overrides of torchrl_adventurer.config.PPOConfig (optional keys take none):"]
+    for group, names in GROUPS.items():
+        lines.append(f"{group}:")
+        for name in names:
+            tp = hints[name]
+            args = [a for a in typing.get_args(tp) if a is not type(None)]
+            if typing.get_origin(tp) is Literal:
+                kind = " | ".join(map(str, args))
+            elif args and type(None) in typing.get_args(tp):
+                kind = f"{args[0].__name__} or none"
+            else:
+                kind = getattr(tp, "__name__", str(tp))
+            value = getattr(default, name)
+            lines.append(f"  {name}={'none' if value is None else repr(value)}  ({kind})" + (f"  {docs[name]}" if name in docs else ""))
     return "\n".join(lines)
 
 

@@ -2,7 +2,7 @@
 
 from .frames import AreaResize
 from .memory import EnvSnapshot, NoveltyMemory, ResetToNovelState
-from .novelty import IntrinsicRewardNorm, NoveltyTransform
+from .intrinsic import IntrinsicRewardNorm, NoveltyTransform
 from .return_norm import IntrinsicReturnNorm
 from .snapshot import SnapshotError, restore, snapshot
 

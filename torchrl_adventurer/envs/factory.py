@@ -127,6 +127,7 @@ def make_env(
     layout_seed: int | None = 1,
     vector: bool = False,
     snapshots: bool = False,
+    batched: bool = False,
 ) -> EnvBase:
     """``num_envs`` copies in a ``SerialEnv`` (seeds ``seed .. seed + num_envs - 1``),
     with ``episode_reward`` (RewardSum, the game score) and, with
@@ -138,16 +139,20 @@ def make_env(
     ``vector=True`` steps the envs in one ``SyncVectorEnv``
     (:func:`make_vector_env`: the same rollouts, faster). ``snapshots=True``
     puts an :class:`~torchrl_adventurer.envs.EnvSnapshot` first on the
-    gymnasium-backed env(s), for :class:`~torchrl_adventurer.envs.ResetToNovelState`."""
+    gymnasium-backed env(s), for :class:`~torchrl_adventurer.envs.ResetToNovelState`.
+    ``batched=True`` gives one env a batch dim too (``[1]``), as collector
+    workers need: a ``MultiSyncCollector`` concatenates workers' batches along
+    dim 0, and batch-less workers' ``[T]`` rollouts would come out as one flat
+    ``[N * T]`` batch, over which GAE would run across workers."""
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     from .memory import EnvSnapshot
 
     kw = dict(sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed)
     transforms = [RewardSum(in_keys=["reward"], out_keys=["episode_reward"])]
-    if vector and num_envs > 1:
+    if vector and (num_envs > 1 or batched):
         base = make_vector_env(name, num_envs=num_envs, seed=seed, **kw)
-    elif num_envs > 1:
+    elif num_envs > 1 or batched:
         fns = [functools.partial(_single_env, name, seed=seed + i, snapshots=snapshots, **kw) for i in range(num_envs)]
         base, snapshots = SerialEnv(num_envs, fns), False  # the sub-envs carry the snapshots
     else:

@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from .novelty import _novelty_in_step, _RunningNorm
+from .intrinsic import _novelty_in_step, _RunningNorm
 
 __all__ = ["IntrinsicReturnNorm"]
 

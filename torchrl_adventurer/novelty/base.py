@@ -247,6 +247,13 @@ class NoveltyEstimator(nn.Module):
             raise KeyError(f"{type(self).__name__} has no loss terms {sorted(unknown)}; known: {list(self.loss_keys)}")
         return self._loss(x, wanted)
 
+    @torch.no_grad()
+    def diagnostics(self, obs: torch.Tensor) -> dict[str, float]:
+        """Estimator-specific numbers to log beside the novelty, on a sample of
+        visited states (keys without a namespace; the recipe logs them under
+        ``novelty/``). Default: none."""
+        return {}
+
     def on_train_step(self) -> None:
         """Called by :class:`NoveltyTrainer` after each training step (all groups
         stepped): the place for state that follows the weights, such as an EMA

@@ -243,6 +243,11 @@ class BiGANNovelty(NoveltyEstimator):
             l_g, l_d = self._components(x)
         return l_g.reshape(batch_shape), l_d.reshape(batch_shape)
 
+    def diagnostics(self, obs: torch.Tensor) -> dict[str, float]:
+        """The means of Eq. 4's two terms, ``L_G_mean`` and ``L_D_mean``."""
+        l_g, l_d = self.components(obs)
+        return {"L_G_mean": float(l_g.mean()), "L_D_mean": float(l_d.mean())}
+
     def _score(self, x: torch.Tensor) -> torch.Tensor:
         # Eq. 4; skip the term whose weight is 0 (the ablations)
         if self.alpha == 1.0:

@@ -1,33 +1,16 @@
-"""Factories and helpers of the PPO recipe, importable by tests and users."""
+"""Exploration metrics of collected batches, and the estimator's familiarisation diagnostic."""
 
 from __future__ import annotations
 
-import functools
-
 import torch
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import Compose, EnvBase
-from torchrl.weight_update import SharedMemWeightSyncScheme
 
-from .config import PPOConfig
 from .envs.atari import MONTEZUMA_KEY_BITS
-from .envs.factory import make_env, task_spec
-from .envs.memory import NoveltyMemory, ResetToNovelState
-from .envs.novelty import NoveltyTransform
-from .novelty import make_estimator
+from .envs.factory import task_spec
 
 __all__ = [
-    "DIAGNOSTICS",
-    "ExplorationMetrics",
-    "Familiarity",
-    "exploration_metrics",
-    "evaluate",
-    "make_novelty",
-    "make_collector",
-    "make_worker_env",
-    "estimator_input",
-    "warm_up_normalizer",
+    "CELL_BIN", "DIAGNOSTICS", "OBJECT_BIN", "OBJECT_MOVED", "ExplorationMetrics", "Familiarity", "advantage_logs", "exploration_metrics",
+    "intrinsic_logs",
 ]
 
 #: side of the square bins of Montezuma's (x, y) RAM position for ``train/binned_cells``
@@ -55,29 +38,26 @@ def exploration_metrics(env: str) -> tuple[str, ...]:
 DIAGNOSTICS = ("train/entropy", "novelty/mean", "novelty/familiarity", "novelty/familiarity_drop", "novelty/intrinsic_reward_std")
 
 
-def make_novelty(cfg: PPOConfig, env: EnvBase) -> NoveltyTransform | None:
-    """The configured estimator wrapped in a :class:`NoveltyTransform` (``None`` for plain PPO).
-
-    What it scores is the task spec's (Atari: the newest frame, RND's choice)."""
-    if cfg.novelty == "none":
-        return None
-    spec = task_spec(cfg.env)
-    obs_shape = tuple(env.observation_spec[spec.obs_key].shape)
-    if spec.image:
-        frames = spec.estimator_frames or obs_shape[-3]
-        shape = (frames, *obs_shape[-2:])
-    else:
-        shape = obs_shape[-1:]
-    kwargs = dict(cfg.extra)
-    if cfg.novelty == "bigan":
-        kwargs.setdefault("alpha", cfg.alpha)
-    estimator = make_estimator(cfg.novelty, shape, **kwargs)
-    return NoveltyTransform(estimator, in_keys=[spec.obs_key], last_frames=spec.estimator_frames)
+def intrinsic_logs(batch: TensorDictBase) -> dict[str, float]:
+    """The novelty and intrinsic reward of a batch (``novelty/*``)."""
+    b, r_i = batch.get(("next", "novelty")), batch.get(("next", "intrinsic_reward"))
+    return {"novelty/mean": float(b.mean()), "novelty/intrinsic_reward_mean": float(r_i.mean()),
+            "novelty/intrinsic_reward_std": float(r_i.std()), "novelty/intrinsic_reward_negative": float((r_i < 0).float().mean())}
 
 
-def estimator_input(novelty: NoveltyTransform, batch: TensorDictBase) -> torch.Tensor:
-    """The visited states of a batch, ``("next", obs)``, as the estimator reads them."""
-    return novelty.input_of(batch.get(("next", novelty.in_keys[0])))
+def _explained_variance(pred: torch.Tensor, target: torch.Tensor) -> float:
+    return float(1 - (target - pred).var() / target.var().clamp_min(1e-8))
+
+
+def advantage_logs(batch: TensorDictBase, beta: float) -> dict[str, float]:
+    """How well each critic fits its stream, and the two streams as they enter
+    PPO's advantage normalisation: A_e and beta * A_i (``train/*``)."""
+    return {
+        "train/explained_variance_ext": _explained_variance(batch.get("state_value_ext"), batch.get("value_target_ext")),
+        "train/explained_variance_int": _explained_variance(batch.get("state_value_int"), batch.get("value_target_int")),
+        "train/advantage_ext_std": float(batch.get("advantage_ext").std()),
+        "train/advantage_int_std": float(beta * batch.get("advantage_int").std()),
+    }
 
 
 class Familiarity:
@@ -109,102 +89,6 @@ class Familiarity:
         fresh = fresh[torch.randperm(fresh.numel())[: self._trained.numel()]].float()
         gap = (fresh.mean() - self._trained.mean()) / fresh.std().clamp_min(1e-8)
         return {"novelty/familiarity": float(gap)}
-
-
-@torch.no_grad()
-def warm_up_normalizer(cfg: PPOConfig, novelty: NoveltyTransform) -> int:
-    """Fill the estimator's input normaliser with ``cfg.obs_norm_warmup``
-    uniform-random steps per env before anything is scored (RND's
-    initialisation; CleanRL runs 50 x 128 random steps). Without it the first
-    batch is scored on raw inputs, and Eq. 5's all-time statistics keep that
-    batch's larger novelty for the whole run. The warm-up envs are seeded apart
-    from the training envs and are not counted in ``total_frames``. Returns the
-    number of states folded in (a multiple of one batch, at least the asked number)."""
-    from torchrl.envs.utils import RandomPolicy
-
-    if cfg.obs_norm_warmup == 0 or novelty.estimator.obs_norm is None:
-        return 0
-    env = make_env(cfg.env, num_envs=cfg.num_envs, seed=cfg.seed + 50_000, sticky_prob=cfg.sticky_prob, max_episode_steps=cfg.max_episode_steps or None, layout_seed=cfg.layout, vector=cfg.vector_env)
-    per_batch = cfg.num_envs * min(cfg.rollout_steps, cfg.obs_norm_warmup)
-    total = cfg.num_envs * cfg.obs_norm_warmup
-    collector = Collector(env, RandomPolicy(env.full_action_spec), frames_per_batch=per_batch, total_frames=total, auto_register_policy_transforms=False)
-    done = 0
-    for batch in collector:
-        novelty.estimator.update_normalizer(novelty.input_of(batch.get(("next", novelty.in_keys[0]))))
-        done += batch.numel()
-    collector.shutdown()
-    return done
-
-
-def _copy(novelty: NoveltyTransform) -> NoveltyTransform:
-    return NoveltyTransform(novelty.estimator, in_keys=novelty.in_keys, last_frames=novelty.last_frames)
-
-
-def make_worker_env(cfg: PPOConfig, worker: int, num_envs: int, novelty: NoveltyTransform | None) -> EnvBase:
-    """A worker's envs; with ``novelty`` the estimator scores inside the worker
-    (one batch over the worker's envs per step).
-
-    With ``cfg.resettable`` a ``ResetToNovelState`` follows the novelty, with a
-    :class:`NoveltyMemory` whose epoch is the worker's share of one collector batch."""
-    kwargs = dict(num_envs=num_envs, seed=cfg.seed + 1000 * worker, sticky_prob=cfg.sticky_prob, max_episode_steps=cfg.max_episode_steps or None, clip_reward=cfg.clip_reward, layout_seed=cfg.layout,
-                  vector=cfg.vector_env, snapshots=cfg.resettable)
-    env = make_env(cfg.env, **kwargs)
-    if cfg.resettable:
-        if novelty is None:
-            raise ValueError("resettable=true needs a novelty estimator")
-        memory = NoveltyMemory(cfg.memory_size, weighting=cfg.memory_weighting, epoch_length=num_envs * cfg.rollout_steps, seed=cfg.seed + worker)
-        env.append_transform(Compose(_copy(novelty), ResetToNovelState(memory)))
-    elif novelty is not None:
-        env.append_transform(_copy(novelty))
-    return env
-
-
-def make_collector(cfg: PPOConfig, actor, novelty: NoveltyTransform | None, *, total_frames: int):
-    """``single``: a ``Collector`` (novelty is scored on the collected batch by the
-    recipe). ``multi``: a ``MultiSyncCollector`` whose workers score novelty in
-    their envs with the estimator's weights in shared memory (workers are
-    forked), so every in-place optimiser step is what the workers use for
-    their next batch. The policy is feed-forward, so the collectors are told not
-    to add TorchRL's recurrent-policy transforms (InitTracker, primers)."""
-    if cfg.policy == "random":
-        from torchrl.envs.utils import RandomPolicy
-
-        env = make_worker_env(cfg, 0, cfg.num_envs, None)
-        actor = RandomPolicy(env.full_action_spec)
-    if cfg.collector == "single" or cfg.policy == "random":
-        env = env if cfg.policy == "random" else make_worker_env(cfg, 0, cfg.num_envs, novelty if cfg.resettable else None)
-        return Collector(env, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device=cfg.device, storing_device="cpu", env_device="cpu", auto_register_policy_transforms=False)
-    if novelty is not None:
-        # Workers must hold the very storages the trainer updates: share them,
-        # and fork the workers (spawn would pickle the estimator by value, and
-        # cannot pickle spectral-norm parametrizations at all).
-        novelty.estimator.share_memory()
-        torch.multiprocessing.set_start_method("fork", force=True)
-    per_worker = cfg.num_envs // cfg.num_workers
-    fns = [functools.partial(make_worker_env, cfg, w, per_worker, novelty) for w in range(cfg.num_workers)]
-    return MultiSyncCollector(
-        fns, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device="cpu", storing_device="cpu", cat_results=0,
-        auto_register_policy_transforms=False,
-        # the recipe calls update_policy_weights_() after each update: workers copy the
-        # new weights between two policy calls, never reading a half-updated policy
-        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
-    )
-
-
-@torch.no_grad()
-def evaluate(cfg: PPOConfig, actor, env: EnvBase) -> dict[str, float]:
-    """One episode of the deterministic policy (mode of the action distribution),
-    capped at ``eval_max_steps``: ``eval/episode_return``, ``eval/episode_length``
-    and, for robotics, ``eval/success``."""
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.rollout(cfg.eval_max_steps, actor, break_when_any_done=True)
-    nxt = td.get("next")
-    out = {"eval/episode_return": float(nxt.get("reward").sum()), "eval/episode_length": float(td.shape[-1])}
-    if "is_success" in nxt.keys():
-        out["eval/success"] = float(nxt.get("is_success")[-1].float().max())
-    return out
 
 
 def _popcount(x: torch.Tensor) -> torch.Tensor:

@@ -103,6 +103,14 @@ class NoveltyTransform(Transform):
             raise ValueError(f"last_frames={self.last_frames} needs [..., C, H, W] frames, got shape {tuple(obs.shape)}")
         return obs[..., -self.last_frames :, :, :]
 
+    def visited_states(self, batch: TensorDictBase) -> torch.Tensor:
+        """The visited states of a collected batch, ``("next", in_key)``, as the
+        estimator reads them (:meth:`input_of`), flattened to ``[N, *shape]``:
+        what the estimator trains on is exactly what this transform scores."""
+        key = self.in_keys[0]
+        obs = batch.get(("next", *((key,) if isinstance(key, str) else key)))
+        return self.input_of(obs).reshape(-1, *self.estimator.observation_shape)
+
     def _novelty(self, obs: torch.Tensor) -> torch.Tensor:
         self._check_process()
         return self.estimator.score(self.input_of(obs)).unsqueeze(-1)

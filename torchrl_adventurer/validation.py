@@ -1,4 +1,4 @@
-"""Novelty-evaluation helpers: random-play frame sets and AUROC.
+"""Novelty-estimator validation (not policy evaluation): random-play frame sets, AUROC and the paper's protocols.
 
 The paper validations (Sec. 5.1) and the tests use these, with any
 :class:`~torchrl_adventurer.novelty.NoveltyEstimator`.
