@@ -21,16 +21,16 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.record.loggers import get_logger
 
 from torchrl_adventurer.checkpoint import Checkpointer, truncate_csv_logs
-from torchrl_adventurer.collection import evaluate_policy, make_collector, make_novelty, make_worker_env, warm_up_normalizer
+from torchrl_adventurer.collection import (evaluate_policy, make_collector, make_novelty, make_worker_env,
+                                           warm_up_normalizer)
 from torchrl_adventurer.config import parse_cli, parse_overrides
 from torchrl_adventurer.envs import IntrinsicReturnNorm, IntrinsicRewardNorm
 from torchrl_adventurer.envs.factory import make_env, make_single_env, task_spec
-from torchrl_adventurer.maps import plot_minigrid_maps
-from torchrl_adventurer.metrics import DIAGNOSTICS, ExplorationMetrics, Familiarity, advantage_logs, exploration_metrics, intrinsic_logs
+from torchrl_adventurer.metrics import ExplorationMetrics, Familiarity, advantage_logs, intrinsic_logs
 from torchrl_adventurer.models import make_models
 from torchrl_adventurer.novelty import NoveltyTrainer
 from torchrl_adventurer.objectives import DualGAE, ppo_update
-from torchrl_adventurer.plotting import plot_runs
+from torchrl_adventurer.plotting import plot_run_pictures
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -43,48 +43,54 @@ def main(argv: list[str] | None = None) -> Path:
 
     # env -> models -> novelty transform and intrinsic-reward normaliser
     spec_env = make_env(cfg.env, seed=cfg.seed, **env_kwargs)
-    models = make_models(spec_env.observation_spec, spec_env.action_spec, image_key=task.obs_key if task.image else None)
+    image_key = task.obs_key if task.image else None
+    models = make_models(spec_env.observation_spec, spec_env.action_spec, image_key=image_key)
     actor, critic, loss_critic = (m.to(cfg.device) for m in models)
     novelty = make_novelty(cfg.novelty, spec_env.observation_spec, task, **cfg.estimator_kwargs())
     spec_env.close()
     decay = cfg.intrinsic_norm_decay
-    reward_norm = IntrinsicRewardNorm(decay=decay) if cfg.intrinsic_norm == "eq5" else IntrinsicReturnNorm(gamma=cfg.gamma_int, decay=decay)
+    reward_norm = (IntrinsicRewardNorm(decay=decay) if cfg.intrinsic_norm == "eq5"
+                   else IntrinsicReturnNorm(gamma=cfg.gamma_int, decay=decay))
 
     # loss, two-stream advantage, optimisers
-    loss_fn = ClipPPOLoss(actor, loss_critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef, critic_coeff=cfg.critic_coef,
-                          normalize_advantage=True)
+    loss_fn = ClipPPOLoss(actor, loss_critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
+                          critic_coeff=cfg.critic_coef, normalize_advantage=True)
     beta = cfg.beta if novelty else 0.0
-    gae = DualGAE(critic, gamma_ext=cfg.gamma_ext, gamma_int=cfg.gamma_int, lmbda=cfg.lmbda, beta=beta, episodic_intrinsic=cfg.episodic_intrinsic,
-                  shifted=True)
+    gae = DualGAE(critic, gamma_ext=cfg.gamma_ext, gamma_int=cfg.gamma_int, lmbda=cfg.lmbda, beta=beta,
+                  episodic_intrinsic=cfg.episodic_intrinsic, shifted=True)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.lr, eps=1e-5)
     trainer = NoveltyTrainer(novelty.estimator) if novelty else None
     metrics, familiarity = ExplorationMetrics(), Familiarity()
 
     # checkpoints: the stateful parts, and what a checkpoint must come from to resume this run
-    parts = dict(actor=actor, critic=critic, optim=optim, reward_norm=reward_norm, metrics=metrics)
-    parts.update(dict(estimator=novelty.estimator, novelty_optim=trainer) if novelty else {})
+    parts = dict(actor=actor, critic=critic, optim=optim, reward_norm=reward_norm, metrics=metrics,
+                 **(dict(estimator=novelty.estimator, novelty_optim=trainer) if novelty else {}))
     shape = list(novelty.estimator.observation_shape) if novelty else None
-    ckpt = Checkpointer(out / "checkpoint.pt", parts, run=dict(env=cfg.env, novelty=cfg.novelty, observation_shape=shape))
+    run = dict(env=cfg.env, novelty=cfg.novelty, observation_shape=shape)
+    ckpt = Checkpointer(out / "checkpoint.pt", parts, run=run)
     counters = ckpt.load(cfg.resume) if cfg.resume else {"frames": 0, "iteration": 0}
     frames, iteration = counters["frames"], counters["iteration"]
     if cfg.resume:
-        truncate_csv_logs(out, frames)
+        truncate_csv_logs(out, frames)  # a resumed run logs no step twice
     if frames >= cfg.total_frames:
         raise ValueError(f"the checkpoint is at {frames} frames already: raise total_frames above it to continue")
     warmup = 0
     if novelty and not cfg.resume:  # a checkpoint holds the normaliser
         warm_env = make_env(cfg.env, num_envs=cfg.num_envs, seed=cfg.seed + 50_000, vector=cfg.vector_env, **env_kwargs)
-        warmup = warm_up_normalizer(novelty, warm_env, steps_per_env=cfg.obs_norm_warmup, rollout_steps=cfg.rollout_steps)
+        warmup = warm_up_normalizer(novelty, warm_env, steps_per_env=cfg.obs_norm_warmup,
+                                    rollout_steps=cfg.rollout_steps)
 
-    # collector: workers (or a resettable env) score novelty in their envs; a single collector's batch is scored at once
+    # collector: workers (or a resettable env) score novelty in their envs, else the batch is scored at once
     workers = cfg.num_workers if cfg.collector == "multi" and cfg.policy == "ppo" else None
     per_worker = cfg.num_envs // (workers or 1)
     in_env = novelty if workers or cfg.resettable else None
-    memory = dict(memory_size=cfg.memory_size, memory_weighting=cfg.memory_weighting, epoch_length=per_worker * cfg.rollout_steps) if cfg.resettable else {}
-    env_fn = functools.partial(make_worker_env, name=cfg.env, num_envs=per_worker, seed=cfg.seed, novelty=in_env, clip_reward=cfg.clip_reward,
-                               vector=cfg.vector_env, **memory, **env_kwargs)
+    memory = dict(memory_size=cfg.memory_size, memory_weighting=cfg.memory_weighting,
+                  epoch_length=per_worker * cfg.rollout_steps) if cfg.resettable else {}
+    env_fn = functools.partial(make_worker_env, name=cfg.env, num_envs=per_worker, seed=cfg.seed, novelty=in_env,
+                               clip_reward=cfg.clip_reward, vector=cfg.vector_env, **memory, **env_kwargs)
     collector = make_collector(env_fn, actor if cfg.policy == "ppo" else None, frames_per_batch=cfg.frames_per_batch,
-                               total_frames=cfg.total_frames - frames, num_workers=workers, novelty=in_env, device=cfg.device)
+                               total_frames=cfg.total_frames - frames, num_workers=workers, novelty=in_env,
+                               device=cfg.device)
     eval_env = make_single_env(cfg.env, seed=cfg.seed + 10_000, **env_kwargs) if cfg.eval_every else None
     logger = get_logger(cfg.logger, logger_name=str(out), experiment_name="csv" if cfg.logger == "csv" else out.name)
 
@@ -92,18 +98,21 @@ def main(argv: list[str] | None = None) -> Path:
         """Intrinsic reward, two-stream GAE, PPO epochs, estimator update (Algorithm 1)."""
         logs: dict[str, float] = {}
         if novelty:
-            batch = reward_norm(novelty(batch))  # scores the batch unless its envs did; Eq. 5 (or RND's) once per batch
+            batch = reward_norm(novelty(batch))  # scored unless the envs did it; Eq. 5 (or RND's) once per batch
             logs.update(intrinsic_logs(batch), **familiarity.heldout(batch["next", "novelty"]))
         else:
             batch["next", "intrinsic_reward"] = torch.zeros_like(batch["next", "reward"])
         logs.update(advantage_logs(gae(batch), beta))
-        logs.update({f"train/{k}": v for k, v in ppo_update(loss_fn, optim, batch, epochs=cfg.ppo_epochs, minibatches=cfg.num_minibatches,
-                                                             max_grad_norm=cfg.max_grad_norm).items()})
+        ppo = ppo_update(loss_fn, optim, batch, epochs=cfg.ppo_epochs, minibatches=cfg.num_minibatches,
+                         max_grad_norm=cfg.max_grad_norm)
+        logs.update({f"train/{k}": v for k, v in ppo.items()})
         if novelty:  # estimator update on the visited states (Algorithm 1, lines 11-17)
             states = novelty.visited_states(batch)
-            est_logs = trainer.update(states, fraction=cfg.novelty_fraction, epochs=cfg.novelty_epochs, minibatches=cfg.novelty_minibatches)
+            est_logs = trainer.update(states, fraction=cfg.novelty_fraction, epochs=cfg.novelty_epochs,
+                                      minibatches=cfg.novelty_minibatches)
             familiarity.trained(trainer.trained_scores)
-            logs.update({f"novelty/{k}": v for k, v in {**est_logs, **novelty.estimator.diagnostics(states[:512])}.items()})
+            est_logs.update(novelty.estimator.diagnostics(states[:512]))
+            logs.update({f"novelty/{k}": v for k, v in est_logs.items()})
         collector.update_policy_weights_()
         return logs
 
@@ -118,7 +127,8 @@ def main(argv: list[str] | None = None) -> Path:
         if cfg.policy == "ppo":  # policy=random, the benchmark's floor, trains nothing
             logs.update(learn(batch))
         frames, iteration, sps_frames = frames + batch.numel(), iteration + 1, sps_frames + batch.numel()
-        logs.update({"time/sps": sps_frames / (time.perf_counter() - t_start), "time/update_s": time.perf_counter() - t_batch})
+        now = time.perf_counter()
+        logs.update({"time/sps": sps_frames / (now - t_start), "time/update_s": now - t_batch})
         if eval_env is not None and iteration % cfg.eval_every == 0:
             logs.update(evaluate_policy(actor, eval_env, max_steps=cfg.eval_max_steps))
         for k, v in logs.items():
@@ -130,10 +140,8 @@ def main(argv: list[str] | None = None) -> Path:
     ckpt.save(frames=frames, iteration=iteration)
     collector.shutdown()
     bar.close()
-    plot_runs([out], out / "curves.png", metrics=(*exploration_metrics(cfg.env), *(DIAGNOSTICS if novelty else DIAGNOSTICS[:1])))
-    if task.family == "minigrid" and cfg.layout_seed is not None:
-        plot_minigrid_maps(cfg.env, metrics.visits, out / "maps.png", estimator=novelty.estimator if novelty else None, layout_seed=cfg.layout_seed,
-                           title=f"{cfg.env}, {cfg.novelty}, {frames:,} frames")
+    plot_run_pictures(out, cfg.env, metrics, estimator=novelty.estimator if novelty else None,
+                      layout_seed=cfg.layout_seed, title=f"{cfg.env}, {cfg.novelty}, {frames:,} frames")
     return out
 
 

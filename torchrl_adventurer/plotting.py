@@ -74,3 +74,21 @@ def plot_runs(run_dirs: list[str | Path], out_png: str | Path, metrics: tuple[st
     fig.savefig(out_png, dpi=100)
     plt.close(fig)
     return out_png
+
+
+def plot_run_pictures(run_dir: str | Path, env: str, metrics, *, estimator=None, layout_seed: int | None = 1, title: str = "") -> list[Path]:
+    """A finished run's pictures: ``curves.png`` (its exploration metrics, and
+    the diagnostics of the intrinsic stream when it had an estimator) and, on
+    a MiniGrid task with a fixed layout, ``maps.png`` (visits and novelty per
+    cell, from ``metrics.visits``)."""
+    from .envs.factory import task_spec
+    from .metrics import DIAGNOSTICS, exploration_metrics
+
+    run_dir = Path(run_dir)
+    names = (*exploration_metrics(env), *(DIAGNOSTICS if estimator is not None else DIAGNOSTICS[:1]))
+    out = [plot_runs([run_dir], run_dir / "curves.png", metrics=names)]
+    if task_spec(env).family == "minigrid" and layout_seed is not None:
+        from .maps import plot_minigrid_maps
+
+        out.append(plot_minigrid_maps(env, metrics.visits, run_dir / "maps.png", estimator=estimator, layout_seed=layout_seed, title=title))
+    return out
