@@ -107,3 +107,20 @@ def test_area_resize_is_a_torchrl_transform_equal_to_the_atari_preprocessing():
     assert floats.shape == (2, 3, 42, 21) and floats.dtype == torch.float32
     with pytest.raises(ValueError, match="channels last: put ToTensorImage before it"):
         AreaResize(84)._apply_transform(torch.zeros(210, 160, 3, dtype=torch.uint8))
+
+
+def test_every_default_key_comes_from_the_keys_module():
+    from torchrl_adventurer import keys as K
+    from torchrl_adventurer.envs import EnvSnapshot, IntrinsicReturnNorm, NoveltyMemory, ResetToNovelState
+    from torchrl_adventurer.objectives import DualGAE
+
+    t = NoveltyTransform(_estimator())
+    assert (t.in_keys, t.out_keys) == ([K.OBSERVATION], [K.NOVELTY])
+    assert IntrinsicRewardNorm().in_keys == [K.NOVELTY, K.REWARD] and IntrinsicRewardNorm().out_keys == [K.INTRINSIC_REWARD]
+    assert IntrinsicReturnNorm().out_keys == [K.INTRINSIC_REWARD]
+    snap, reset = EnvSnapshot(), ResetToNovelState(NoveltyMemory(2))
+    assert (snap.state_key, snap.request_key, snap.restore_key) == (K.ENV_STATE, K.RESTORE_STATE, K.RESTORE)
+    assert reset.out_keys == [K.RESET_FROM_MEMORY, K.MEMORY_NOVELTY, K.MEMORY_NEAR_DEATH]
+    keys = DualGAE.default_keys()
+    assert (keys.intrinsic_reward, keys.advantage_ext, keys.value_target_int) == (K.INTRINSIC_REWARD, K.ADVANTAGE_EXT, K.VALUE_TARGET_INT)
+    assert K.INTRINSIC_REWARD in K.TORCHRL_DEFAULTS and "NOVELTY" in K.__all__

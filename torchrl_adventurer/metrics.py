@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
+from . import keys as K
 from .envs.atari import MONTEZUMA_KEY_BITS
 from .envs.factory import task_spec
 
@@ -40,7 +41,7 @@ DIAGNOSTICS = ("train/entropy", "novelty/mean", "novelty/familiarity", "novelty/
 
 def intrinsic_logs(batch: TensorDictBase) -> dict[str, float]:
     """The novelty and intrinsic reward of a batch (``novelty/*``)."""
-    b, r_i = batch.get(("next", "novelty")), batch.get(("next", "intrinsic_reward"))
+    b, r_i = batch.get(("next", K.NOVELTY)), batch.get(("next", K.INTRINSIC_REWARD))
     return {"novelty/mean": float(b.mean()), "novelty/intrinsic_reward_mean": float(r_i.mean()),
             "novelty/intrinsic_reward_std": float(r_i.std()), "novelty/intrinsic_reward_negative": float((r_i < 0).float().mean())}
 
@@ -153,26 +154,26 @@ class ExplorationMetrics:
         done = nxt.get("done").squeeze(-1)
         out: dict[str, float] = {}
         if done.any():
-            out["train/episode_return"] = float(nxt.get("episode_reward").squeeze(-1)[done].mean())
+            out["train/episode_return"] = float(nxt.get(K.EPISODE_REWARD).squeeze(-1)[done].mean())
             out["train/episodes"] = float(done.sum())
-            if "is_success" in nxt.keys():
-                out["train/success_rate"] = float(nxt.get("is_success").reshape(done.shape)[done].float().mean())
-            if "object_displacement" in nxt.keys():
-                moved = nxt.get("object_displacement").reshape(done.shape)[done] > OBJECT_MOVED
+            if K.IS_SUCCESS in nxt.keys():
+                out["train/success_rate"] = float(nxt.get(K.IS_SUCCESS).reshape(done.shape)[done].float().mean())
+            if K.OBJECT_DISPLACEMENT in nxt.keys():
+                moved = nxt.get(K.OBJECT_DISPLACEMENT).reshape(done.shape)[done] > OBJECT_MOVED
                 out["train/object_moved_rate"] = float(moved.float().mean())
-        if "object_position" in nxt.keys():
-            pos = torch.div(nxt.get("object_position").reshape(-1, 3), OBJECT_BIN, rounding_mode="floor").long()
+        if K.OBJECT_POSITION in nxt.keys():
+            pos = torch.div(nxt.get(K.OBJECT_POSITION).reshape(-1, 3), OBJECT_BIN, rounding_mode="floor").long()
             self.object_cells.update(map(tuple, pos.unique(dim=0).tolist()))
             out["train/object_cells"] = float(len(self.object_cells))
-        if "reset_from_memory" in nxt.keys():
-            flags = nxt.get("reset_from_memory").reshape(done.shape)
+        if K.RESET_FROM_MEMORY in nxt.keys():
+            flags = nxt.get(K.RESET_FROM_MEMORY).reshape(done.shape)
             if done.any():
                 out["train/episodes_from_memory"] = float(flags[done].float().mean())
-            mem = nxt.get("memory_novelty")[..., -1, :].reshape(-1, 3)  # last step of each env
+            mem = nxt.get(K.MEMORY_NOVELTY)[..., -1, :].reshape(-1, 3)  # last step of each env
             out["novelty/memory_min"], out["novelty/memory_mean"], out["novelty/memory_max"] = (float(v) for v in mem.mean(0))
-            out["novelty/memory_near_death"] = float(nxt.get("memory_near_death")[..., -1, :].mean())
-        if "agent_cell" in nxt.keys():
-            cells = nxt.get("agent_cell").reshape(-1, 3)
+            out["novelty/memory_near_death"] = float(nxt.get(K.MEMORY_NEAR_DEATH)[..., -1, :].mean())
+        if K.AGENT_CELL in nxt.keys():
+            cells = nxt.get(K.AGENT_CELL).reshape(-1, 3)
             xy, counts = cells[:, :2].unique(dim=0, return_counts=True)
             for (x, y), n in zip(xy.tolist(), counts.tolist()):
                 self.visits[(x, y)] = self.visits.get((x, y), 0) + n
@@ -180,8 +181,8 @@ class ExplorationMetrics:
             self.rooms.update(cells[:, 2].unique().tolist())
             out["train/cells_visited"] = float(len(self.cells))
             out["train/rooms_visited"] = float(len(self.rooms))
-        if "ram_cell" in nxt.keys():
-            ram = nxt.get("ram_cell").reshape(-1, nxt.get("ram_cell").shape[-1])
+        if K.RAM_CELL in nxt.keys():
+            ram = nxt.get(K.RAM_CELL).reshape(-1, nxt.get(K.RAM_CELL).shape[-1])
             cells = ram[:, :3]
             self.cells.update(map(tuple, cells.unique(dim=0).tolist()))
             binned = torch.stack([cells[:, 0], cells[:, 1] // CELL_BIN, cells[:, 2] // CELL_BIN], -1)
@@ -190,9 +191,9 @@ class ExplorationMetrics:
             out["train/rooms_visited"] = float(len(self.rooms))
             out["train/cells_visited"] = float(len(self.cells))
             out["train/binned_cells"] = float(len(self.binned))
-            if ram.shape[-1] >= 4 and "ram_cell" in batch.keys():
+            if ram.shape[-1] >= 4 and K.RAM_CELL in batch.keys():
                 keys_now = ram[:, 3] & MONTEZUMA_KEY_BITS
-                keys_before = batch.get("ram_cell").reshape(ram.shape)[:, 3] & MONTEZUMA_KEY_BITS  # the state the step acted in
+                keys_before = batch.get(K.RAM_CELL).reshape(ram.shape)[:, 3] & MONTEZUMA_KEY_BITS  # the state the step acted in
                 self.key_pickups += int(((keys_now & ~keys_before) != 0).sum())
                 self.doors_opened += int((_popcount(keys_now) < _popcount(keys_before)).sum())  # a door uses up a key
                 out["train/key_pickups"] = float(self.key_pickups)

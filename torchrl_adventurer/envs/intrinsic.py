@@ -12,6 +12,7 @@ from torchrl.data.tensor_specs import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from ..novelty.base import NoveltyEstimator
+from .. import keys as K
 
 __all__ = ["NoveltyTransform", "IntrinsicRewardNorm"]
 
@@ -68,8 +69,8 @@ class NoveltyTransform(Transform):
         if not isinstance(estimator, NoveltyEstimator):
             raise TypeError(f"NoveltyTransform needs a NoveltyEstimator, got {type(estimator).__name__}")
         self._default_in_key = in_keys is None
-        in_keys = _one_key(in_keys, "observation", "in_key", "NoveltyTransform")
-        out_keys = _one_key(out_keys, "novelty", "out_key", "NoveltyTransform")
+        in_keys = _one_key(in_keys, K.OBSERVATION, "in_key", "NoveltyTransform")
+        out_keys = _one_key(out_keys, K.NOVELTY, "out_key", "NoveltyTransform")
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         if last_frames is not None and last_frames <= 0:
             raise ValueError(f"last_frames must be positive, got {last_frames}")
@@ -289,10 +290,10 @@ class IntrinsicRewardNorm(_RunningNorm):
         clip: float | None = None,
         decay: float | None = None,
     ):
-        in_keys = ["novelty", "reward"] if in_keys is None else list(in_keys)
+        in_keys = [K.NOVELTY, K.REWARD] if in_keys is None else list(in_keys)
         if len(in_keys) != 2:
             raise ValueError(f"IntrinsicRewardNorm takes in_keys=[novelty_key, reward_key], got {in_keys}")
-        out_keys = _one_key(out_keys, "intrinsic_reward", "out_key", "IntrinsicRewardNorm")
+        out_keys = _one_key(out_keys, K.INTRINSIC_REWARD, "out_key", "IntrinsicRewardNorm")
         super().__init__(in_keys=in_keys, out_keys=out_keys, decay=decay)
         if min_std <= 0:
             raise ValueError(f"min_std must be positive, got {min_std}")

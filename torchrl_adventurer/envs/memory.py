@@ -16,6 +16,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Compose, Transform
 
 from .snapshot import SnapshotError, decode_state, encode_state, encoded_size, gym_sub_envs, restore, snapshot
+from .. import keys as K
 
 __all__ = ["EnvSnapshot", "NoveltyMemory", "ResetToNovelState"]
 
@@ -183,7 +184,8 @@ class EnvSnapshot(Transform):
         restore_key: Default: ``"restore"``.
     """
 
-    def __init__(self, *, capacity: int | None = None, state_key: str = "env_state", request_key: str = "restore_state", restore_key: str = "restore"):
+    def __init__(self, *, capacity: int | None = None, state_key: str = K.ENV_STATE, request_key: str = K.RESTORE_STATE,
+                 restore_key: str = K.RESTORE):
         super().__init__(in_keys=[], out_keys=[state_key])
         if capacity is not None and capacity <= 16:
             raise ValueError(f"capacity must hold an encoded state (> 16 bytes), got {capacity}")
@@ -323,9 +325,9 @@ class ResetToNovelState(Transform):
         state_key, request_key, restore_key: :class:`EnvSnapshot`'s keys.
     """
 
-    def __init__(self, memory: NoveltyMemory, *, novelty_key: str = "novelty", probability: float = 1.0, admit_delay: int = 12,
-                 lives_key: str = "lives", state_key: str = "env_state", request_key: str = "restore_state", restore_key: str = "restore"):
-        super().__init__(in_keys=[novelty_key, state_key], out_keys=["reset_from_memory", "memory_novelty", "memory_near_death"])
+    def __init__(self, memory: NoveltyMemory, *, novelty_key: str = K.NOVELTY, probability: float = 1.0, admit_delay: int = 12,
+                 lives_key: str = K.LIVES, state_key: str = K.ENV_STATE, request_key: str = K.RESTORE_STATE, restore_key: str = K.RESTORE):
+        super().__init__(in_keys=[novelty_key, state_key], out_keys=[K.RESET_FROM_MEMORY, K.MEMORY_NOVELTY, K.MEMORY_NEAR_DEATH])
         if not isinstance(memory, NoveltyMemory):
             raise TypeError(f"ResetToNovelState needs a NoveltyMemory, got {type(memory).__name__}")
         if not 0.0 <= probability <= 1.0:
@@ -360,9 +362,9 @@ class ResetToNovelState(Transform):
     def _flags(self, td: TensorDictBase) -> TensorDictBase:
         shape = td.batch_size
         td = td.exclude(self.state_key, self.request_key, self.restore_key)
-        td.set("reset_from_memory", self._flag_buffer(shape).clone())
-        td.set("memory_novelty", torch.tensor(self.memory.stats(), dtype=torch.float32).expand(*shape, 3).clone())
-        td.set("memory_near_death", torch.full((*shape, 1), self.near_death_share(), dtype=torch.float32))
+        td.set(K.RESET_FROM_MEMORY, self._flag_buffer(shape).clone())
+        td.set(K.MEMORY_NOVELTY, torch.tensor(self.memory.stats(), dtype=torch.float32).expand(*shape, 3).clone())
+        td.set(K.MEMORY_NEAR_DEATH, torch.full((*shape, 1), self.near_death_share(), dtype=torch.float32))
         return td
 
     def _admit(self, pending: deque, *, due_only: bool) -> None:
@@ -460,9 +462,9 @@ class ResetToNovelState(Transform):
         if self.state_key not in observation_spec.keys():
             raise SnapshotError(_NO_SNAPSHOT.format(key=self.state_key))
         del observation_spec[self.state_key]  # read here, not passed on: a collector would store it
-        observation_spec["reset_from_memory"] = Binary(n=1, shape=(*shape, 1), dtype=torch.bool)
-        observation_spec["memory_novelty"] = Unbounded(shape=(*shape, 3), dtype=torch.float32)
-        observation_spec["memory_near_death"] = Unbounded(shape=(*shape, 1), dtype=torch.float32)
+        observation_spec[K.RESET_FROM_MEMORY] = Binary(n=1, shape=(*shape, 1), dtype=torch.bool)
+        observation_spec[K.MEMORY_NOVELTY] = Unbounded(shape=(*shape, 3), dtype=torch.float32)
+        observation_spec[K.MEMORY_NEAR_DEATH] = Unbounded(shape=(*shape, 1), dtype=torch.float32)
         return observation_spec
 
     def transform_state_spec(self, state_spec: Composite) -> Composite:

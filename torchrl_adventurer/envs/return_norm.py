@@ -9,6 +9,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from .intrinsic import _novelty_in_step, _RunningNorm
+from .. import keys as K
 
 __all__ = ["IntrinsicReturnNorm"]
 
@@ -57,8 +58,8 @@ class IntrinsicReturnNorm(_RunningNorm):
         min_std: float = 1e-8,
         decay: float | None = None,
     ):
-        in_keys = ["novelty"] if in_keys is None else list(in_keys)
-        out_keys = ["intrinsic_reward"] if out_keys is None else list(out_keys)
+        in_keys = [K.NOVELTY] if in_keys is None else list(in_keys)
+        out_keys = [K.INTRINSIC_REWARD] if out_keys is None else list(out_keys)
         if len(in_keys) != 1 or len(out_keys) != 1:
             raise ValueError(f"IntrinsicReturnNorm takes one in_key and one out_key, got {in_keys}, {out_keys}")
         super().__init__(in_keys=in_keys, out_keys=out_keys, decay=decay)

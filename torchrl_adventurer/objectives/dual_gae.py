@@ -13,6 +13,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives.value import ValueEstimatorBase
 from torchrl.objectives.value.functional import generalized_advantage_estimate
+from .. import keys as K
 
 __all__ = ["dual_gae", "DualGAE"]
 
@@ -152,13 +153,13 @@ class DualGAE(ValueEstimatorBase):
         ``value_target_ext``, ``value_target_int``.
         """
 
-        intrinsic_reward: NestedKey = "intrinsic_reward"
-        value_ext: NestedKey = "state_value_ext"
-        value_int: NestedKey = "state_value_int"
-        advantage_ext: NestedKey = "advantage_ext"
-        advantage_int: NestedKey = "advantage_int"
-        value_target_ext: NestedKey = "value_target_ext"
-        value_target_int: NestedKey = "value_target_int"
+        intrinsic_reward: NestedKey = K.INTRINSIC_REWARD
+        value_ext: NestedKey = K.STATE_VALUE_EXT
+        value_int: NestedKey = K.STATE_VALUE_INT
+        advantage_ext: NestedKey = K.ADVANTAGE_EXT
+        advantage_int: NestedKey = K.ADVANTAGE_INT
+        value_target_ext: NestedKey = K.VALUE_TARGET_EXT
+        value_target_int: NestedKey = K.VALUE_TARGET_INT
 
     default_keys = _AcceptedKeys
 
