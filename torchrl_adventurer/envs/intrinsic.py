@@ -13,6 +13,7 @@ from torchrl.envs.transforms import Transform
 
 from ..novelty.base import NoveltyEstimator
 from .. import keys as K
+from ..stats import fold_moments
 
 __all__ = ["NoveltyTransform", "IntrinsicRewardNorm"]
 
@@ -213,16 +214,7 @@ class _RunningNorm(Transform):
     def _fold(self, values: torch.Tensor, mean: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
         """Fold ``values`` into the running ``mean`` / ``var`` buffers (Chan et al.)
         and the count; returns the batch's weight ``n / (count + n)``."""
-        n = values.numel()
-        if self.decay is not None:
-            self.count.mul_(self.decay)
-        tot = self.count + n
-        w = n / tot
-        delta = values.mean() - mean
-        var.copy_(var * (1 - w) + values.var(unbiased=False) * w + delta.pow(2) * w * (1 - w))
-        mean += delta * w
-        self.count.copy_(tot)
-        return w
+        return fold_moments(mean, var, self.count, values.mean(), values.var(unbiased=False), values.numel(), decay=self.decay)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return tensordict_reset

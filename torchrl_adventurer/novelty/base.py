@@ -29,6 +29,8 @@ from tensordict import TensorDict
 from torch import nn
 from torch.nn.utils import parametrize
 
+from ..stats import fold_moments
+
 __all__ = [
     "NoveltyEstimator",
     "NoveltyTrainer",
@@ -71,16 +73,7 @@ class RunningObsNorm(nn.Module):
         n = x.shape[0]
         if n == 0:
             return
-        b_mean = x.mean(0)
-        b_var = x.var(0, unbiased=False)
-        tot = self.count + n
-        w = (n / tot).float()
-        delta = b_mean - self.mean
-        m2 = self.var * (self.count / tot).float() + b_var * w
-        m2 += delta.pow(2) * (w * (self.count / tot).float())
-        self.mean += delta * w
-        self.var.copy_(m2)
-        self.count.copy_(tot)
+        fold_moments(self.mean, self.var, self.count, x.mean(0), x.var(0, unbiased=False), n)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.count == 0:
