@@ -100,7 +100,7 @@ def make_vector_env(name: str, *, num_envs: int, seed: int = 0, sticky_prob: flo
     (``AutoresetMode.DISABLED``), so TorchRL resets the done envs by mask, as
     it does a ``SerialEnv``'s: the step that ends an episode returns its true
     last observation, the reset observation comes in the next root. Rollouts
-    equal a ``SerialEnv``'s step for step (``tests/test_vector_env.py``)."""
+    equal a ``SerialEnv``'s step for step (``tests/envs/test_vector_env.py``)."""
     import gymnasium as gym
 
     made = [_gym_env(name, seed=seed + i, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed) for i in range(num_envs)]

@@ -41,7 +41,7 @@ class MiniGridPixels(gym.Wrapper):
     shows it), laid out from the egocentric encoding the env computes at every
     step anyway; each distinct (object, colour, state) tile is rendered once
     and looked up after. The frames equal MiniGrid's own POV render
-    (``get_pov_render``) pixel for pixel (``tests/test_minigrid.py``), but
+    (``get_pov_render``) pixel for pixel (``tests/envs/test_minigrid.py``), but
     ``RGBImgPartialObsWrapper`` re-renders the view tile by tile at every step
     and capped the env at about 1,800 steps/s here.
     ``info["is_success"]`` is 1.0 on the step that reaches the goal.

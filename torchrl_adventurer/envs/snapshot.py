@@ -29,7 +29,7 @@ uses them.
 
 **Private reaches.** Everything below that touches a private attribute of
 TorchRL or gymnasium goes through the functions of this module, and
-``tests/test_resettable.py`` pins the versions it was written for
+``tests/envs/test_resettable.py`` pins the versions it was written for
 (:data:`WRITTEN_FOR`): ``GymWrapper._env`` (TorchRL keeps the gymnasium env
 there and has no public accessor), ``TimeLimit._elapsed_steps`` (gymnasium has
 no setter) and ``MujocoRobotEnv._get_obs`` (gymnasium-robotics computes the

@@ -41,7 +41,7 @@ class BiGANNovelty(NoveltyEstimator):
     norms are averaged over elements (so alpha weighs the two terms whatever the
     image size) and measured in the normalised input space.
 
-    What made this work on Atari frames (see ``tests/test_bigan_frames.py``):
+    What made this work on Atari frames (see ``tests/novelty/test_bigan_frames.py``):
 
     * **Per-pixel input normalisation** (running mean / std, clipped to +-5, as
       RND does). Raw [0, 1] frames let the score follow image brightness; the
@@ -112,7 +112,7 @@ class BiGANNovelty(NoveltyEstimator):
       less than one update, so it barely slows familiarisation; it costs
       memory, not scoring time (0.99x the live networks' rate). With both changes
       (and the L1 cycle loss of that time) an update lowered the novelty of
-      the states it trained on (``tests/test_bigan_frames.py``), a newly
+      the states it trained on (``tests/novelty/test_bigan_frames.py``), a newly
       visited room lost 70 % of its excess novelty in 4 batches instead of
       40-59 %, and the mixed-game condition on Gravitar (500 steps of 64 on
       half Montezuma, half Gravitar; held-out Gravitar against held-out

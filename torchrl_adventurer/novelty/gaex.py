@@ -39,7 +39,7 @@ class GAEXNovelty(NoveltyEstimator):
     N(0, 16 I) points too (0.02). With fakes spread around the data D's
     optimum is ``p / (p + p_G + p_ref)``, which falls off the data wherever the
     reference has mass. AUROC of N(2.5, I) against held-out N(0, I) after 300
-    updates (``tests/test_gaex.py``; three seeds each, or mean / min over five):
+    updates (``tests/novelty/test_gaex.py``; three seeds each, or mean / min over five):
 
     =========================================  =======================
     change                                     N(2.5, I) vs N(0, I)
@@ -60,7 +60,7 @@ class GAEXNovelty(NoveltyEstimator):
     std the perturbed states overlap the visited ones and only blur D there
     (the [0.25, 8] row).
     With the default, far points are novel too (N(10, I), N(0, 100 I): 1.00),
-    and the off-plane check of ``tests/test_baselines.py`` rises from
+    and the off-plane check of ``tests/novelty/test_baselines.py`` rises from
     0.79-0.86 to 0.97-0.99 (5 seeds). Near-off points stay harder: N(1, I)
     0.86 / 0.78 (pure GAEX 0.16), against 0.94-0.99 for RND, the VAE and the
     BiGAN. On frames D tells the noisy states apart at once (``loss_reference``
@@ -76,7 +76,7 @@ class GAEXNovelty(NoveltyEstimator):
     the visited states never change and scored mirrored Montezuma frames and
     another game *less* novel than held-out Montezuma frames (AUROC 0.0 after
     200 updates); on [0, 1] frames it reached 0.97 / 1.0 after 200 / 300
-    updates (``tests/test_baselines.py``, measured before the reference
+    updates (``tests/novelty/test_baselines.py``, measured before the reference
     fakes).
 
     Spectral norm on every D layer keeps the logits bounded, so the score does

@@ -76,7 +76,7 @@ class DualGAE(ValueEstimatorBase):
     ``[..., 2] = [ext, int]``. That is the contract with a dual value head:
     a critic whose ``state_value`` is ``[V_ext, V_int]`` (as
     :func:`~torchrl_adventurer.models.make_models` builds it) regresses both
-    heads on it in ``ClipPPOLoss``'s critic loss (``tests/test_dual_gae.py``).
+    heads on it in ``ClipPPOLoss``'s critic loss (``tests/objectives/test_dual_gae.py``).
 
     Two ways to use it with ``ClipPPOLoss``, as with TorchRL's ``GAE``: call
     it on the collected ``[num_envs, T]`` batch before splitting it into
