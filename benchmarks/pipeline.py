@@ -39,7 +39,7 @@ def _collector_sps(env, num_envs: int, batches: int, steps: int) -> dict:
 def _env_only(num_envs: int, batches: int, steps: int, env: str = "montezuma") -> dict:
     from torchrl_adventurer.envs.factory import make_env
 
-    return _collector_sps(make_env(env, num_envs=num_envs), num_envs, batches, steps)
+    return _collector_sps(make_env(env, num_envs=num_envs, vector=True), num_envs, batches, steps)  # the recipe's envs
 
 
 def _env_only_ale_vector(num_envs: int, batches: int, steps: int) -> dict:
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     ale = res["env_only_ale_vector"]
     lines = ["| method | SPS | fraction of env-only | fraction of AtariVectorEnv env-only | peak RSS MB |", "|---|---|---|---|---|",
-             f"| env only (random policy, our SerialEnv) | {res['env_only']['sps']:.0f} | 1.00 | {res['env_only']['sps'] / ale['sps']:.2f} | {res['env_only']['peak_rss_mb']:.0f} |",
+             f"| env only (random policy, our vector env) | {res['env_only']['sps']:.0f} | 1.00 | {res['env_only']['sps'] / ale['sps']:.2f} | {res['env_only']['peak_rss_mb']:.0f} |",
              *([f"| env only (random policy, ale-py AtariVectorEnv) | {ale['sps']:.0f} | | 1.00 | {ale['peak_rss_mb']:.0f} |"] if atari else [])]
     for name, r in res["methods"].items():
         lines.append(f"| {name} | {r['sps']:.0f} | {r['fraction_of_env_only']:.2f} | {r['fraction_of_ale_vector_env_only']:.2f} | {r['peak_rss_mb']:.0f} |")

@@ -23,16 +23,10 @@ OBJECT_MOVED = 0.02
 
 
 def exploration_metrics(env: str) -> tuple[str, ...]:
-    """The metrics that say how far a run explored on a task (the exploration
-    benchmark aggregates them; the recipe draws them)."""
-    family = task_spec(env).family
-    if env == "montezuma":
-        return ("train/binned_cells", "train/rooms_visited", "train/key_pickups", "train/doors_opened", "train/episode_return")
-    if family == "robotics":
-        return ("train/object_moved_rate", "train/object_cells", "train/success_rate", "eval/success")
-    if family == "minigrid":
-        return ("train/success_rate", "train/cells_visited", "train/rooms_visited", "train/episode_return")
-    return ("train/episode_return",)
+    """The metrics that say how far a run explored on a task (its
+    :attr:`~torchrl_adventurer.envs.factory.TaskSpec.metrics`; the exploration
+    benchmark aggregates them, the recipe draws them)."""
+    return task_spec(env).metrics
 
 
 #: what the intrinsic stream did, drawn beside the exploration metrics

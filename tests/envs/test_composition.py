@@ -124,3 +124,13 @@ def test_every_default_key_comes_from_the_keys_module():
     keys = DualGAE.default_keys()
     assert (keys.intrinsic_reward, keys.advantage_ext, keys.value_target_int) == (K.INTRINSIC_REWARD, K.ADVANTAGE_EXT, K.VALUE_TARGET_INT)
     assert K.INTRINSIC_REWARD in K.TORCHRL_DEFAULTS and "NOVELTY" in K.__all__
+
+
+def test_the_factory_returns_the_task_spec_with_the_env():
+    from torchrl_adventurer.envs.factory import make_task
+
+    env, task = make_task("multiroom", num_envs=2, vector=True)
+    assert task.kind == "pixels" and task.obs_key in env.observation_spec.keys() and task.estimator_frames is None
+    assert "train/success_rate" in task.metrics
+    env, task = make_task("fetch_pick_and_place")
+    assert task.kind == "vector" and env.observation_spec[task.obs_key].shape == (31,) and "train/object_moved_rate" in task.metrics

@@ -15,7 +15,7 @@ from .atari import ATARI_GAMES, make_atari_gym
 from .minigrid import MINIGRID_TASKS, make_minigrid_gym
 from .robotics import ROBOTICS_TASKS, make_robotics_gym
 
-__all__ = ["ENV_NAMES", "TaskSpec", "is_atari", "make_env", "make_single_env", "make_vector_env", "novelty_key", "task_spec"]
+__all__ = ["ENV_NAMES", "TaskSpec", "is_atari", "make_env", "make_single_env", "make_task", "make_vector_env", "novelty_key", "task_spec"]
 
 ENV_NAMES = ("montezuma", "gravitar", "solaris", "fetch_pick_and_place", "hand_manipulate_block", *MINIGRID_TASKS)
 
@@ -33,6 +33,9 @@ class TaskSpec:
             ``None``: the whole observation.
         sign_clip: whether ``clip_reward`` applies (Atari's scores; robotics and
             MiniGrid rewards are already in [-1, 1]).
+        metrics: the exploration metrics the task supports (what
+            :class:`~torchrl_adventurer.metrics.ExplorationMetrics` can log from
+            its envs' keys), the ones the exploration benchmark aggregates.
     """
 
     family: Literal["atari", "robotics", "minigrid"]
@@ -40,17 +43,25 @@ class TaskSpec:
     image: bool
     estimator_frames: int | None
     sign_clip: bool
+    metrics: tuple[str, ...] = ("train/episode_return",)
+
+    @property
+    def kind(self) -> str:
+        """``"pixels"`` or ``"vector"``: what the estimator and the policy read."""
+        return "pixels" if self.image else "vector"
 
 
 def task_spec(name: str) -> TaskSpec:
     """The :class:`TaskSpec` of a task name (``ENV_NAMES``, an ``ALE/...``,
     ``Fetch...`` / ``Hand...`` or ``MiniGrid-...`` id)."""
+    if name == "montezuma" or "MontezumaRevenge" in name:  # the RAM cells give rooms, cells, keys and doors
+        return TaskSpec("atari", "pixels", True, 1, True, ("train/binned_cells", "train/rooms_visited", "train/key_pickups", "train/doors_opened", "train/episode_return"))
     if name in ATARI_GAMES or name.startswith("ALE/"):
         return TaskSpec("atari", "pixels", True, 1, True)
     if name in ROBOTICS_TASKS or name.startswith(("Fetch", "Hand")):
-        return TaskSpec("robotics", "observation", False, None, False)
+        return TaskSpec("robotics", "observation", False, None, False, ("train/object_moved_rate", "train/object_cells", "train/success_rate", "eval/success"))
     if name in MINIGRID_TASKS or name.startswith("MiniGrid-"):
-        return TaskSpec("minigrid", "pixels", True, None, False)
+        return TaskSpec("minigrid", "pixels", True, None, False, ("train/success_rate", "train/cells_visited", "train/rooms_visited", "train/episode_return"))
     raise ValueError(f"unknown env {name!r}; known: {', '.join(ENV_NAMES)}")
 
 
@@ -162,3 +173,10 @@ def make_env(
     if clip_reward and task_spec(name).sign_clip:
         transforms.append(SignTransform(in_keys=["reward"], out_keys=["reward"]))
     return TransformedEnv(base, Compose(*transforms))
+
+
+def make_task(name: str, **kwargs) -> tuple[EnvBase, TaskSpec]:
+    """:func:`make_env` with the task's :class:`TaskSpec`: the env, and what a
+    pipeline needs to know of it (the observation key, the frames the
+    estimator sees, pixels or vector, the metrics it supports)."""
+    return make_env(name, **kwargs), task_spec(name)
