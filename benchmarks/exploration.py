@@ -12,6 +12,7 @@ estimator (and the policy for ``random``).
     python benchmarks/exploration.py aggregate --env montezuma --out results/exploration/montezuma.json
     python benchmarks/exploration.py aggregate --env montezuma --at-frames 131072 ...  # at a common budget
     python benchmarks/exploration.py run --quick ...                       # 2,048 frames a run
+    python benchmarks/exploration.py run --env multiroom --tag multiroom_procedural layout_seed=none ...  # the procedural layout
 
 Frames are agent steps (Atari: 4 emulator frames each, frameskip 4).
 
@@ -86,12 +87,12 @@ def export_run(run: Path, dest: Path, env: str) -> Path:
 
 
 def run_one(root: Path, env: str, method: str, seed: int, frames: int, extra: list[str], intrinsic_norm: str = "rnd",
-            export: Path | None = None) -> str:
+            export: Path | None = None, folder: str | None = None) -> str:
     """Run (or resume) one grid cell; ``"exported"`` if ``export`` holds it finished already."""
     from torchrl_adventurer.checkpoint import load_checkpoint
 
-    out = run_dir(root, env, method, seed)
-    done_at = None if export is None else run_dir(export, env, method, seed)
+    out = run_dir(root, folder or env, method, seed)
+    done_at = None if export is None else run_dir(export, folder or env, method, seed)
     if done_at is not None and _frames_done(done_at) >= frames:
         return "exported"
     ckpt = out / "checkpoint.pt"
@@ -135,7 +136,7 @@ def _runs_at(root: Path, env: str, method: str, at: int | None) -> tuple[dict[Pa
     return {r: n for r, n in done.items() if r.name not in incomplete}, incomplete
 
 
-def aggregate(root: Path, env: str, at: int | None = None) -> dict:
+def aggregate(root: Path, env: str, at: int | None = None, folder: str | None = None) -> dict:
     """IQM and 95 % bootstrap CI over seeds of each method's final metrics; with
     ``at``, read every run as it stood at ``at`` frames and leave out the runs
     that have not got that far (listed under "incomplete")."""
@@ -143,7 +144,7 @@ def aggregate(root: Path, env: str, at: int | None = None) -> dict:
 
     res: dict = {}
     for method in METHODS:
-        runs, incomplete = _runs_at(root, env, method, at)
+        runs, incomplete = _runs_at(root, folder or env, method, at)
         if not runs and not incomplete:
             continue
         res[method] = {"seeds": len(runs), "frames": min(runs.values(), default=0) if at is None else at}
@@ -170,6 +171,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--out", default=None, help="aggregate: JSON path (a PNG of curves is written beside it)")
     p.add_argument("--at-frames", type=int, default=None, help="aggregate: read the runs as they stood at this many frames")
     p.add_argument("--quick", action="store_true", help="2,048 frames, small rollouts")
+    p.add_argument("--tag", default=None, help="the runs' folder under --root / --export instead of the env's name "
+                   "(e.g. multiroom_procedural for layout_seed=none, so its runs stay apart from the fixed layout's)")
     p.add_argument("--intrinsic-norm", default="rnd", choices=["rnd", "eq5"], help="the one intrinsic-reward normaliser of every arm with an estimator")
     p.add_argument("extra", nargs="*", help="more recipe key=value overrides")
     args = p.parse_intermixed_args(argv)  # recipe overrides may come before or after the options
@@ -182,17 +185,18 @@ def main(argv: list[str] | None = None) -> dict:
         extra += ["num_envs=4", "rollout_steps=64", "eval_every=0", "obs_norm_warmup=64"]
     if args.command == "run":
         export = Path(args.export) if args.export and not args.quick else None  # --quick runs are smoke runs: not kept
-        status = {f"{m}/seed{s}": run_one(root, args.env, m, s, args.frames, extra, args.intrinsic_norm, export) for m in args.methods for s in args.seeds}
+        status = {f"{m}/seed{s}": run_one(root, args.env, m, s, args.frames, extra, args.intrinsic_norm, export, args.tag)
+                  for m in args.methods for s in args.seeds}
         print(json.dumps(status))
         return status
-    res = aggregate(root, args.env, args.at_frames)
+    res = aggregate(root, args.env, args.at_frames, args.tag)
     out = Path(args.out or root / f"{args.env}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))
     from torchrl_adventurer.plotting import plot_runs
     from torchrl_adventurer.metrics import DIAGNOSTICS
 
-    runs = [r for m in METHODS for r in _runs_at(root, args.env, m, args.at_frames)[0]]
+    runs = [r for m in METHODS for r in _runs_at(root, args.tag or args.env, m, args.at_frames)[0]]
     if runs:
         plot_runs(runs, out.with_suffix(".png"), metrics=(*final_metrics(args.env), *DIAGNOSTICS), max_frames=args.at_frames)
     names = final_metrics(args.env)

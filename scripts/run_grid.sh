@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# Runs exploration-grid cells in two lanes side by side (OMP_NUM_THREADS=1 each: 1.4x the
+# throughput of one process on 2 cores), from a frozen copy of the code (a git worktree of
+# HEAD), so that editing the checkout does not change a grid half-way. Every cell is resumable
+# (benchmarks/exploration.py resumes from the run's checkpoint) and is exported to
+# results/exploration/runs when it finishes; cells found there are skipped.
+#
+#   bash scripts/run_grid.sh "multiroom:ppo:3:1000000 multiroom:ppo_rnd:3:1000000" \
+#                            "montezuma:adventurer:0:262144 fetch_pick_and_place:random:0:100000"
+#
+# A cell is env:method:seed:frames[:extra recipe args separated by commas], e.g.
+# multiroom:adventurer:0:1000000:layout_seed=none for the procedural layout (its runs go
+# under multiroom_procedural, in runs/grid and in the export). Logs: runs/grid/lane_A.log, lane_B.log. Stop a
+# lane after its current cell: touch runs/grid/stop_A (or stop_B).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+repo=$(pwd)
+tree=$(mktemp -d /tmp/grid_tree.XXXX)
+git worktree add -f "$tree" HEAD --detach > /dev/null
+ln -sfn "$repo/.venv" "$tree/.venv"
+mkdir -p runs/grid
+
+lane() {
+    local name=$1; shift
+    for cell in $1; do
+        [ -f "runs/grid/stop_$name" ] && break
+        IFS=: read -r env method seed frames extra <<< "$cell"
+        args=() tag=()
+        if [ -n "${extra:-}" ]; then
+            IFS=, read -r -a args <<< "$extra"
+            case "$extra" in *layout_seed=none*) tag=(--tag "${env}_procedural") ;; esac
+        fi
+        echo "$(date +%H:%M:%S) start $cell" >> "runs/grid/lane_$name.log"
+        (cd "$tree" && OMP_NUM_THREADS=1 PYTHONPATH="$tree" .venv/bin/python benchmarks/exploration.py run --env "$env" \
+            --frames "$frames" --seeds "$seed" --methods "$method" ${tag[@]+"${tag[@]}"} --root "$repo/runs/grid" --export "$repo/results/exploration/runs" \
+            eval_every=0 ${args[@]+"${args[@]}"}) >> "runs/grid/lane_$name.log" 2>&1 || echo "$(date +%H:%M:%S) FAILED $cell" >> "runs/grid/lane_$name.log"
+        echo "$(date +%H:%M:%S) end $cell" >> "runs/grid/lane_$name.log"
+    done
+}
+
+lane A "${1:-}" &
+lane B "${2:-}" &
+wait
+git worktree remove --force "$tree"
