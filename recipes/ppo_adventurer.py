@@ -82,7 +82,8 @@ def main(argv: list[str] | None = None) -> Path:
 
     # collector: workers (or a resettable env) score novelty in their envs, else the batch is scored at once
     workers = cfg.num_workers if cfg.collector == "multi" and cfg.policy == "ppo" else None
-    per_worker = cfg.num_envs // (workers or 1)
+    ray_collectors = cfg.num_collectors if cfg.collector == "ray" else None
+    per_worker = cfg.num_envs // (workers or ray_collectors or 1)
     in_env = novelty if workers or cfg.resettable else None
     memory = dict(memory_size=cfg.memory_size, memory_weighting=cfg.memory_weighting,
                   epoch_length=per_worker * cfg.rollout_steps) if cfg.resettable else {}
@@ -90,7 +91,7 @@ def main(argv: list[str] | None = None) -> Path:
                                clip_reward=cfg.clip_reward, vector=cfg.vector_env, **memory, **env_kwargs)
     collector = make_collector(env_fn, actor if cfg.policy == "ppo" else None, frames_per_batch=cfg.frames_per_batch,
                                total_frames=cfg.total_frames - frames, num_workers=workers, novelty=in_env,
-                               device=cfg.device)
+                               device=cfg.device, ray_collectors=ray_collectors, ray_address=cfg.ray_address)
     eval_env = make_single_env(cfg.env, seed=cfg.seed + 10_000, **env_kwargs) if cfg.eval_every else None
     logger = get_logger(cfg.logger, logger_name=str(out), experiment_name="csv" if cfg.logger == "csv" else out.name)
 
@@ -118,28 +119,30 @@ def main(argv: list[str] | None = None) -> Path:
 
     bar = tqdm.tqdm(total=cfg.total_frames, initial=frames, unit="frames", disable=not cfg.progress)
     t_start, sps_frames = time.perf_counter(), 0
-    for batch in collector:
-        t_batch = time.perf_counter()
-        batch = batch.to(cfg.device)
-        logs: dict[str, float] = metrics(batch)
-        if iteration == 0 and warmup:
-            logs["time/warmup_frames"] = float(warmup)
-        if cfg.policy == "ppo":  # policy=random, the benchmark's floor, trains nothing
-            logs.update(learn(batch))
-        frames, iteration, sps_frames = frames + batch.numel(), iteration + 1, sps_frames + batch.numel()
-        now = time.perf_counter()
-        logs.update({"time/sps": sps_frames / (now - t_start), "time/update_s": now - t_batch})
-        if eval_env is not None and iteration % cfg.eval_every == 0:
-            logs.update(evaluate_policy(actor, eval_env, max_steps=cfg.eval_max_steps))
-        for k, v in logs.items():
-            logger.log_scalar(k, v, step=frames)
-        bar.update(batch.numel())
-        bar.set_postfix(ret=logs.get("train/episode_return", float("nan")), sps=int(logs["time/sps"]))
-        if iteration % cfg.checkpoint_every == 0:
-            ckpt.save(frames=frames, iteration=iteration)
-    ckpt.save(frames=frames, iteration=iteration)
-    collector.shutdown()
-    bar.close()
+    try:  # the collector (its worker processes, Ray) shuts down on an exception too
+        for batch in collector:
+            t_batch = time.perf_counter()
+            batch = batch.to(cfg.device)
+            logs: dict[str, float] = metrics(batch)
+            if iteration == 0 and warmup:
+                logs["time/warmup_frames"] = float(warmup)
+            if cfg.policy == "ppo":  # policy=random, the benchmark's floor, trains nothing
+                logs.update(learn(batch))
+            frames, iteration, sps_frames = frames + batch.numel(), iteration + 1, sps_frames + batch.numel()
+            now = time.perf_counter()
+            logs.update({"time/sps": sps_frames / (now - t_start), "time/update_s": now - t_batch})
+            if eval_env is not None and iteration % cfg.eval_every == 0:
+                logs.update(evaluate_policy(actor, eval_env, max_steps=cfg.eval_max_steps))
+            for k, v in logs.items():
+                logger.log_scalar(k, v, step=frames)
+            bar.update(batch.numel())
+            bar.set_postfix(ret=logs.get("train/episode_return", float("nan")), sps=int(logs["time/sps"]))
+            if iteration % cfg.checkpoint_every == 0:
+                ckpt.save(frames=frames, iteration=iteration)
+        ckpt.save(frames=frames, iteration=iteration)
+    finally:
+        collector.shutdown()
+        bar.close()
     plot_run_pictures(out, cfg.env, metrics, estimator=novelty.estimator if novelty else None,
                       layout_seed=cfg.layout_seed, title=f"{cfg.env}, {cfg.novelty}, {frames:,} frames")
     return out

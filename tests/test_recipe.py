@@ -120,6 +120,10 @@ def test_bad_config_values_raise_clear_errors():
     assert parse_overrides(["layout_seed=none", "max_episode_steps=none"]).layout_seed is None
     with pytest.raises(ValueError, match="layout_seed must be >= 0, or none"):
         parse_overrides(["layout_seed=-1"])
+    with pytest.raises(ValueError, match="multiple of num_collectors"):
+        parse_overrides(["collector=ray", "num_envs=3", "num_collectors=2"])
+    with pytest.raises(ValueError, match="resettable=true with collector=ray"):
+        parse_overrides(["collector=ray", "resettable=true"])
 
 
 def test_a_checkpoint_of_another_task_is_refused_naming_the_difference(tmp_path):

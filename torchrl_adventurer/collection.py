@@ -88,7 +88,8 @@ def make_worker_env(worker: int, name: str, *, num_envs: int, seed: int = 0, nov
 
 
 def make_collector(env_fn: Callable[[int], EnvBase], actor, *, frames_per_batch: int, total_frames: int, num_workers: int | None = None,
-                   novelty: NoveltyTransform | None = None, device: str = "cpu"):
+                   novelty: NoveltyTransform | None = None, device: str = "cpu", ray_collectors: int | None = None,
+                   ray_address: str | None = None):
     """``env_fn(worker)`` builds a worker's envs (a ``functools.partial`` of
     :func:`make_worker_env`). ``num_workers=None``: one
     ``Collector`` in this process. Else a ``MultiSyncCollector`` of
@@ -99,7 +100,19 @@ def make_collector(env_fn: Callable[[int], EnvBase], actor, *, frames_per_batch:
     score with next (spawn would send them a stale copy:
     :meth:`~torchrl_adventurer.novelty.NoveltyEstimator.stale_copy_reason`).
     ``actor=None``: a uniform-random policy. The policy is feed-forward, so the
-    collectors add none of TorchRL's recurrent-policy transforms."""
+    collectors add none of TorchRL's recurrent-policy transforms.
+
+    ``ray_collectors=N``: TorchRL's ``RayCollector`` with N remote collectors
+    (:class:`RayBatches`), on a local Ray instance sized to this machine or,
+    with ``ray_address`` (``auto``, ``HOST:PORT``), on a running cluster. Its
+    envs must not score novelty (the learner scores the collected batch), and
+    the policy's weights go to the collectors through TorchRL's Ray weight sync
+    at each ``update_policy_weights_()``."""
+    if ray_collectors is not None:
+        if novelty is not None:
+            raise ValueError("on Ray the learner scores the collected batch: give the collectors' envs no NoveltyTransform (novelty=None)")
+        return RayBatches(env_fn, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, num_collectors=ray_collectors,
+                          address=ray_address)
     if num_workers is None:
         env = env_fn(0)
         actor = RandomPolicy(env.full_action_spec) if actor is None else actor
@@ -117,6 +130,53 @@ def make_collector(env_fn: Callable[[int], EnvBase], actor, *, frames_per_batch:
         # new weights between two policy calls, never reading a half-updated policy
         weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
     )
+
+
+class RayBatches:
+    """TorchRL's ``RayCollector`` for PPO: synchronous (one batch from every
+    remote collector per iteration, all collected with the same policy
+    weights), its ``[collectors, envs, T]`` stack laid out ``[num_envs, T]`` as
+    the other collectors lay theirs, and Ray shut down with it.
+
+    The policy's weights travel through TorchRL's ``RayWeightSyncScheme``,
+    whose process-group send needs contiguous tensors (torchrl 0.15, ray 2.60):
+    the image trunk keeps its conv weights channels-last for speed, so they are
+    made contiguous here (the trunk still runs channels-last inputs)."""
+
+    def __init__(self, env_fn: Callable[[int], EnvBase], actor, *, frames_per_batch: int, total_frames: int, num_collectors: int,
+                 address: str | None = None):
+        try:
+            import ray  # noqa: F401
+            from torchrl.collectors.distributed import RayCollector
+        except ImportError:
+            raise ImportError("collector=ray needs Ray: pip install 'torchrl-adventurer[ray]'") from None
+        import os
+
+        if actor is None:
+            raise ValueError("a Ray collector needs a policy")
+        for p in actor.parameters():
+            p.data = p.data.contiguous()
+        init = {"address": address} if address else {"num_cpus": os.cpu_count(), "include_dashboard": False, "log_to_driver": False}
+        self.collector = RayCollector(
+            [functools.partial(env_fn, w) for w in range(num_collectors)], actor, frames_per_batch=frames_per_batch, total_frames=total_frames,
+            num_collectors=num_collectors, sync=True, ray_init_config=init, collector_kwargs={"auto_register_policy_transforms": False},
+        )
+
+    def __iter__(self):
+        for batch in self.collector:
+            yield batch.reshape(-1, batch.shape[-1])
+
+    def update_policy_weights_(self) -> None:
+        self.collector.update_policy_weights_()
+
+    def shutdown(self) -> None:
+        import ray
+
+        try:
+            self.collector.shutdown()
+        finally:
+            if ray.is_initialized():
+                ray.shutdown()
 
 
 @torch.no_grad()
