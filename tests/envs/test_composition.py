@@ -19,8 +19,8 @@ def _mock_with_novelty(estimator):
     return TransformedEnv(ContinuousActionVecMockEnv(), NoveltyTransform(estimator))
 
 
-def _estimator():
-    return make_estimator("rnd", (7,), hidden=8, latent_dim=4)
+def _estimator(name="rnd"):
+    return make_estimator(name, (7,), hidden=8, latent_dim=4)
 
 
 def test_a_private_copy_of_the_estimator_in_another_process_refuses_to_score():
@@ -33,8 +33,9 @@ def test_a_private_copy_of_the_estimator_in_another_process_refuses_to_score():
     t._novelty(torch.zeros(2, 7))  # shared weights, forked: the worker follows every update
 
 
-def test_spawned_parallel_workers_with_the_estimator_inside_fail_with_the_fix(capfd):
-    env = ParallelEnv(1, functools.partial(_mock_with_novelty, _estimator()), mp_start_method="spawn")
+@pytest.mark.parametrize("name", ["rnd", "bigan"])  # the BiGAN's spectral norm pickles through make_estimator's recipe
+def test_spawned_parallel_workers_with_the_estimator_inside_fail_with_the_fix(capfd, name):
+    env = ParallelEnv(1, functools.partial(_mock_with_novelty, _estimator(name)), mp_start_method="spawn")
     with pytest.raises(RuntimeError):
         env.rollout(2)  # the worker refuses to score with its copy, and dies naming the fix
     try:

@@ -145,3 +145,17 @@ def test_misleading_image_inputs_get_errors_that_name_the_fix():
     with pytest.raises(ValueError, match=r"must lie in \[0, 1\].*divide by 255"):
         est.score(frames.float())
     torch.testing.assert_close(est.score(frames), est.score(frames.float() / 255))
+
+
+@pytest.mark.parametrize("name", ["bigan", "rnd", "vae", "gaex"])
+def test_estimators_pickle_through_their_recipe_spectral_norm_included(name):
+    import pickle
+
+    from torchrl_adventurer.novelty import make_estimator
+
+    est = make_estimator(name, (1, 28, 28), latent_dim=8)
+    x = torch.rand(6, 1, 28, 28)
+    est.update_normalizer(x)
+    copy = pickle.loads(pickle.dumps(est))  # torch alone refuses parametrized modules (BiGAN's spectral norm)
+    torch.testing.assert_close(copy.score(x), est.score(x))
+    assert copy.stale_copy_reason() is None  # unpickled in the process that built it

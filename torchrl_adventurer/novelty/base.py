@@ -131,6 +131,15 @@ class NoveltyEstimator(nn.Module):
         if os.getpid() != self._home_pid:
             self._unpickled_in = os.getpid()  # sent to this process by value (a spawned worker's copy)
 
+    def __reduce__(self):
+        """Pickle as the :func:`make_estimator` call that built it plus its
+        ``state_dict``: torch refuses to pickle parametrized modules (the BiGAN's
+        spectral norm) any other way, and a spawned worker needs a copy."""
+        recipe = getattr(self, "_recipe", None)
+        if recipe is None:
+            return super().__reduce__()
+        return (_rebuild, (recipe, self.state_dict(), self._home_pid))
+
     def stale_copy_reason(self) -> str | None:
         """Why this estimator, in this process, may not follow the updates the
         trainer makes to the original (``None``: it does).
@@ -460,4 +469,17 @@ def make_estimator(name: str, observation_shape: Sequence[int], **kwargs) -> Nov
     """Build a registered estimator by name (``bigan``, ``bigan_lg``, ``bigan_ld``, ...)."""
     if name not in _REGISTRY:
         raise ValueError(f"unknown novelty estimator {name!r}; known estimators: {', '.join(estimator_names())}")
-    return _REGISTRY[name](observation_shape, **kwargs)
+    estimator = _REGISTRY[name](observation_shape, **kwargs)
+    estimator._recipe = (name, tuple(observation_shape), dict(kwargs))  # how to rebuild it when unpickled
+    return estimator
+
+
+def _rebuild(recipe: tuple, state: dict, home_pid: int) -> NoveltyEstimator:
+    """Unpickle an estimator that :func:`make_estimator` built: build it again, load its state."""
+    name, shape, kwargs = recipe
+    estimator = make_estimator(name, shape, **kwargs)
+    estimator.load_state_dict(state)
+    estimator._home_pid = home_pid
+    if os.getpid() != home_pid:
+        estimator._unpickled_in = os.getpid()
+    return estimator
