@@ -6,6 +6,7 @@ runs in its own process.
     python benchmarks/pipeline.py --json pipeline.json          # full: 16 envs x 128 steps, 4 epochs x 4 minibatches
     python benchmarks/pipeline.py --quick --json /tmp/pipe.json # under a minute or two
     python benchmarks/pipeline.py --env multiroom --batches 8 --no-scaling --json results/pipeline_minigrid.json
+    python benchmarks/pipeline.py --collectors --env multiroom --json results/collectors.json  # single, multi (fork, spawn), ray (1, 2)
 """
 
 from __future__ import annotations
@@ -52,16 +53,85 @@ def _env_only_ale_vector(num_envs: int, batches: int, steps: int) -> dict:
     return _collector_sps(env, num_envs, batches, steps)
 
 
-def _recipe(novelty: str, num_envs: int, batches: int, steps: int, env: str = "montezuma") -> dict:
+def _recipe(novelty: str, num_envs: int, batches: int, steps: int, env: str = "montezuma", collector: list[str] = ()) -> dict:
+    """The recipe's ``time/sps`` after its last batch; its SPS over the batches
+    but the first (``steady_sps``; the first waits for worker processes or Ray
+    actors to start); the learner's mean update time per batch
+    (``time/update_s``) over the same batches."""
     from torchrl_adventurer import load_recipe
 
     ppo_adventurer = load_recipe("ppo_adventurer")
 
     with tempfile.TemporaryDirectory() as out:
         ppo_adventurer.main([f"novelty={novelty}", f"env={env}", f"num_envs={num_envs}", f"rollout_steps={steps}", f"total_frames={num_envs * steps * batches}",
-                             f"output_dir={out}", "progress=false", "eval_every=0", "checkpoint_every=1000", "obs_norm_warmup=128"])  # the warm-up is outside time/sps
-        rows = (Path(out) / "csv" / "scalars" / "time" / "sps.csv").read_text().splitlines()
-    return {"sps": float(rows[-1].split(",")[1])}
+                             f"output_dir={out}", "progress=false", "eval_every=0", "checkpoint_every=1000", "obs_norm_warmup=128",  # the warm-up is outside time/sps
+                             *collector])
+        scalars = Path(out) / "csv" / "scalars" / "time"
+        rows = [tuple(map(float, r.split(",")[:2])) for r in (scalars / "sps.csv").read_text().splitlines()]
+        updates = [float(r.split(",")[1]) for r in (scalars / "update_s.csv").read_text().splitlines()[1:]]
+    (f1, s1), (fn, sn) = rows[0], rows[-1]  # time/sps is cumulative: frames / seconds since the loop started
+    steady = (fn - f1) / (fn / sn - f1 / s1)  # without the first batch, which waits for the workers to start
+    return {"sps": sn, "steady_sps": steady, "update_s": sum(updates) / len(updates)}
+
+
+#: the collector configurations of ``--collectors`` (recipe overrides)
+COLLECTORS = {
+    "single": ["collector=single"],
+    "multi_fork_2": ["collector=multi", "num_workers=2", "mp_start_method=fork"],
+    "multi_spawn_2": ["collector=multi", "num_workers=2", "mp_start_method=spawn"],
+    "ray_1": ["collector=ray", "num_collectors=1"],
+    "ray_2": ["collector=ray", "num_collectors=2"],
+}
+
+
+def collectors(env: str, novelty: str, num_envs: int, steps: int, batches: int, rounds: int) -> dict:
+    """SPS and learner update time of every collector configuration, at the
+    same envs and batch, in alternating rounds (each configuration once per
+    round, so a noisy window hits all of them), and the projection.
+
+    The recipe is synchronous: a batch takes its collection time plus the
+    learner's update time, ``frames / sps = t_collect + t_update``. A
+    collector's envs produce ``frames / t_collect`` frames per second however
+    many collectors run beside it on their own cores, while one learner
+    consumes at most ``frames / t_update``. So one learner keeps about
+    ``t_collect / t_update`` collectors busy if collection and update overlap
+    (an asynchronous collector), and ``num_envs`` scales to that many times the
+    measured envs."""
+    runs = {name: [] for name in COLLECTORS}
+    for _ in range(rounds):
+        for name, overrides in COLLECTORS.items():
+            runs[name].append(run({"kind": "recipe", "novelty": novelty, "num_envs": num_envs, "batches": batches, "steps": steps,
+                                   "env": env, "collector": overrides}))
+    frames = num_envs * steps
+    out = {"settings": {"env": env, "novelty": novelty, "num_envs": num_envs, "rollout_steps": steps, "batches": batches, "rounds": rounds},
+           "configs": {}}
+    for name, rs in runs.items():
+        sps = [r["steady_sps"] for r in rs]
+        update = sum(r["update_s"] for r in rs) / len(rs)
+        mean = sum(sps) / len(sps)
+        out["configs"][name] = {"overrides": COLLECTORS[name], "sps": sps, "sps_mean": mean, "update_s": update,
+                                "collect_s": frames / mean - update,
+                                "vs_single": mean / (sum(r["steady_sps"] for r in runs["single"]) / rounds)}
+    single = out["configs"]["single"]
+    per_learner = single["collect_s"] / single["update_s"]
+    out["projection"] = {
+        "collect_fps_per_collector": frames / single["collect_s"], "learner_fps": frames / single["update_s"],
+        "collectors_per_learner": per_learner, "envs_per_learner": per_learner * num_envs,
+    }
+    return out
+
+
+def _collectors_table(res: dict) -> str:
+    s = res["settings"]
+    lines = [f"{s['env']}, novelty={s['novelty']}, {s['num_envs']} envs x {s['rollout_steps']} steps, {s['batches']} batches, {s['rounds']} rounds",
+             "| collector | SPS per round | mean | vs single | update s/batch | collection s/batch |", "|---|---|---|---|---|---|"]
+    for name, c in res["configs"].items():
+        lines.append(f"| {name} | {', '.join(f'{x:.0f}' for x in c['sps'])} | {c['sps_mean']:.0f} | {c['vs_single']:.2f} | {c['update_s']:.2f} | {c['collect_s']:.2f} |")
+    p = res["projection"]
+    lines.append(f"\none collector of {s['num_envs']} envs: {p['collect_fps_per_collector']:.0f} frames/s collected; the learner: "
+                 f"{p['learner_fps']:.0f} frames/s updated; it keeps {p['collectors_per_learner']:.1f} such collectors "
+                 f"({p['envs_per_learner']:.0f} envs) busy")
+    return "\n".join(lines)
 
 
 def _child(spec: dict) -> None:
@@ -90,11 +160,22 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--env", default="montezuma", help="the task (the AtariVectorEnv bound is measured for montezuma only)")
     p.add_argument("--batches", type=int, default=None, help="batches a configuration (default 4, --quick 2)")
     p.add_argument("--no-scaling", action="store_true", help="skip the num_envs scaling rows")
+    p.add_argument("--collectors", action="store_true", help="only the collector comparison (single, multi fork/spawn, ray 1/2) and its projection")
+    p.add_argument("--novelty", default="bigan", help="--collectors: the estimator")
+    p.add_argument("--rounds", type=int, default=2, help="--collectors: alternating rounds")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
         _child(json.loads(args.child))
         return {}
+    if args.collectors:
+        steps, envs = (32, 4) if args.quick else (128, 16)
+        res = collectors(args.env, args.novelty, envs, steps, args.batches or (2 if args.quick else 5), 1 if args.quick else args.rounds)
+        res["command"] = "python benchmarks/pipeline.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        print(_collectors_table(res))
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=2))
+        return res
     steps, batches = (32, 2) if args.quick else (128, 4)
     batches = args.batches or batches
     envs = 4 if args.quick else 16

@@ -80,10 +80,10 @@ def main(argv: list[str] | None = None) -> Path:
         warmup = warm_up_normalizer(novelty, warm_env, steps_per_env=cfg.obs_norm_warmup,
                                     rollout_steps=cfg.rollout_steps)
 
-    # collector: workers (or a resettable env) score novelty in their envs, else the batch is scored at once
+    # collector: multi workers (and resettable envs) score novelty in their envs, else the learner scores the batch
     workers = cfg.num_workers if cfg.collector == "multi" and cfg.policy == "ppo" else None
     ray_collectors = cfg.num_collectors if cfg.collector == "ray" else None
-    per_worker = cfg.num_envs // (workers or ray_collectors or 1)
+    per_worker = cfg.num_envs // (workers or (ray_collectors or 1) * cfg.num_workers_per_collector)
     in_env = novelty if workers or cfg.resettable else None
     memory = dict(memory_size=cfg.memory_size, memory_weighting=cfg.memory_weighting,
                   epoch_length=per_worker * cfg.rollout_steps) if cfg.resettable else {}
@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> Path:
                                clip_reward=cfg.clip_reward, vector=cfg.vector_env, **memory, **env_kwargs)
     collector = make_collector(env_fn, actor if cfg.policy == "ppo" else None, frames_per_batch=cfg.frames_per_batch,
                                total_frames=cfg.total_frames - frames, num_workers=workers, novelty=in_env,
-                               device=cfg.device, ray_collectors=ray_collectors, ray_address=cfg.ray_address)
+                               device=cfg.device, start_method=cfg.mp_start_method, ray_collectors=ray_collectors,
+                               workers_per_collector=cfg.num_workers_per_collector, ray_address=cfg.ray_address)
     eval_env = make_single_env(cfg.env, seed=cfg.seed + 10_000, **env_kwargs) if cfg.eval_every else None
     logger = get_logger(cfg.logger, logger_name=str(out), experiment_name="csv" if cfg.logger == "csv" else out.name)
 

@@ -15,7 +15,9 @@ from torchrl_adventurer.models import make_models
 from torchrl_adventurer.novelty import NoveltyTrainer
 import functools
 
-from torchrl_adventurer.collection import make_collector, make_novelty, make_worker_env
+from torchrl.envs.utils import RandomPolicy
+
+from torchrl_adventurer.collection import ESTIMATOR_MODEL_ID, NoveltyCollector, make_collector, make_novelty, make_worker_env
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["num_envs=2", "rollout_steps=32", "num_minibatches=2", "ppo_epochs=1", "progress=false", "novelty_minibatches=2", "obs_norm_warmup=16"]
@@ -76,14 +78,17 @@ def _log_prob(actor, batch):
         return actor.get_dist(batch.exclude("action_log_prob").clone()).log_prob(batch["action"])
 
 
-def test_multi_collector_workers_use_the_trainers_estimator_and_policy(tmp_path):
+@pytest.mark.parametrize("start_method", ["spawn", "fork"])
+def test_multi_collector_workers_use_the_trainers_estimator_and_policy(start_method):
+    """The estimator reaches the workers through TorchRL's weight-sync scheme, under either start method."""
     cfg = parse_overrides([*TINY, "env=montezuma", "collector=multi", "num_workers=2", "total_frames=192", SMALL_NETS])
     env = make_env(cfg.env)
     actor = make_models(env.observation_spec, env.action_spec, image_key="pixels").actor
     novelty = make_novelty(cfg.novelty, env.observation_spec, task_spec(cfg.env), **cfg.estimator_kwargs())
     trainer = NoveltyTrainer(novelty.estimator)
     env_fn = functools.partial(make_worker_env, name=cfg.env, num_envs=1, novelty=novelty)
-    collector = make_collector(env_fn, actor, frames_per_batch=cfg.frames_per_batch, total_frames=cfg.total_frames, num_workers=2, novelty=novelty)
+    collector = make_collector(env_fn, actor, frames_per_batch=cfg.frames_per_batch, total_frames=cfg.total_frames, num_workers=2,
+                               novelty=novelty, start_method=start_method)
     try:
         for i, batch in enumerate(collector):
             assert batch.shape == (2, 32)  # one env per worker, still laid out [num_envs, T]
@@ -104,6 +109,21 @@ def test_multi_collector_workers_use_the_trainers_estimator_and_policy(tmp_path)
     assert i == 2
 
 
+def test_the_workers_collector_exposes_its_envs_estimator_for_weight_sync():
+    env = make_env("multiroom")
+    novelty = make_novelty("rnd", env.observation_spec, task_spec("multiroom"), latent_dim=8, hidden=8, channels=(8, 8, 8))
+    for memory_size in (None, 4):  # the resettable premise puts a transform after the novelty
+        worker = make_worker_env(0, "multiroom", num_envs=1, novelty=novelty, memory_size=memory_size)
+        collector = NoveltyCollector(worker, RandomPolicy(worker.full_action_spec), frames_per_batch=8, total_frames=8)
+        assert getattr(collector, ESTIMATOR_MODEL_ID) is novelty.estimator
+        collector.shutdown()
+    plain = NoveltyCollector(make_worker_env(0, "multiroom", num_envs=1), RandomPolicy(worker.full_action_spec), frames_per_batch=8,
+                             total_frames=8)
+    with pytest.raises(AttributeError, match="no NoveltyTransform"):
+        plain.estimator
+    plain.shutdown()
+
+
 def test_bad_config_values_raise_clear_errors():
     with pytest.raises(ValueError, match="unknown config key 'evn'"):
         parse_overrides(["evn=montezuma"])
@@ -122,8 +142,13 @@ def test_bad_config_values_raise_clear_errors():
         parse_overrides(["layout_seed=-1"])
     with pytest.raises(ValueError, match="multiple of num_collectors"):
         parse_overrides(["collector=ray", "num_envs=3", "num_collectors=2"])
-    with pytest.raises(ValueError, match="resettable=true with collector=ray"):
-        parse_overrides(["collector=ray", "resettable=true"])
+    with pytest.raises(ValueError, match="resettable=true with collector=ray .* num_workers_per_collector=1"):
+        parse_overrides(["collector=ray", "resettable=true", "num_workers_per_collector=2", "num_envs=8"])
+    with pytest.raises(ValueError, match="ray_address and num_workers_per_collector are collector=ray keys"):
+        parse_overrides(["ray_address=auto"])
+    with pytest.raises(ValueError, match="mp_start_method is a collector=multi key"):
+        parse_overrides(["mp_start_method=spawn"])
+    assert parse_overrides(["collector=ray", "resettable=true"]).resettable  # worker-side scoring on Ray
 
 
 def test_a_checkpoint_of_another_task_is_refused_naming_the_difference(tmp_path):

@@ -8,20 +8,22 @@ can call them; ``recipes/ppo_adventurer.py`` maps its config onto them.
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Callable
 
 import torch
+from tensordict import TensorDict
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import Compose, EnvBase
+from torchrl.envs import Compose, EnvBase, ParallelEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_type
-from torchrl.weight_update import SharedMemWeightSyncScheme
+from torchrl.weight_update import MultiProcessWeightSyncScheme
 
 from .envs.factory import TaskSpec, make_env
 from .envs.intrinsic import NoveltyTransform
 from .envs.memory import NoveltyMemory, ResetToNovelState
 from .novelty import make_estimator
 
-__all__ = ["evaluate_policy", "make_collector", "make_novelty", "make_worker_env", "warm_up_normalizer"]
+__all__ = ["ESTIMATOR_MODEL_ID", "NoveltyCollector", "POLICY_AND_ESTIMATOR_MODEL_ID", "SyncedBatches", "evaluate_policy", "make_collector", "make_novelty", "make_worker_env", "warm_up_normalizer"]
 
 
 def make_novelty(name: str, observation_spec, task: TaskSpec, **estimator_kwargs) -> NoveltyTransform | None:
@@ -66,6 +68,46 @@ def _copy(novelty: NoveltyTransform) -> NoveltyTransform:
     return NoveltyTransform(novelty.estimator, in_keys=novelty.in_keys, last_frames=novelty.last_frames)
 
 
+#: the model id of the estimator in the weight-sync schemes: an attribute of
+#: the workers' collector (:class:`NoveltyCollector`), without dots
+ESTIMATOR_MODEL_ID = "estimator"
+#: the model id of the policy and the estimator together, on Ray (:class:`NoveltyCollector`)
+POLICY_AND_ESTIMATOR_MODEL_ID = "policy_and_estimator"
+
+
+class NoveltyCollector(Collector):
+    """TorchRL's ``Collector`` that exposes the estimator scoring in its env as
+    ``collector.estimator``, so a weight-sync scheme reaches it under the model
+    id :data:`ESTIMATOR_MODEL_ID`. A dotted path such as
+    ``"env.transform[-1].estimator"`` would name it as well, but TorchRL 0.15's
+    ``RayCollector`` splits model ids on dots when it connects the remote
+    receivers (``cascade_execute(f"_receiver_schemes['{model_id}'].connect")``),
+    and the transform's index changes with the resettable premise."""
+
+    @property
+    def policy_and_estimator(self) -> torch.nn.ModuleDict:
+        """The policy and the estimator as one module (model id
+        :data:`POLICY_AND_ESTIMATOR_MODEL_ID`), for one Ray weight-sync scheme
+        that carries both: TorchRL 0.15's remote collector receives on every
+        registered scheme whenever any one of them sends, so two Ray schemes
+        deadlock. The modules are the collector's own: received weights land
+        in them."""
+        if getattr(self, "_policy_and_estimator", None) is None:
+            self._policy_and_estimator = torch.nn.ModuleDict({"policy": self.get_model("policy"), "estimator": self.estimator})
+        return self._policy_and_estimator
+
+    @property
+    def estimator(self):
+        transforms = [self.env.transform] if isinstance(self.env, TransformedEnv) else []
+        while transforms:
+            t = transforms.pop(0)
+            if isinstance(t, NoveltyTransform):
+                return t.estimator
+            if isinstance(t, Compose):
+                transforms.extend(t)
+        raise AttributeError("this collector's env has no NoveltyTransform, so no estimator to sync")
+
+
 def make_worker_env(worker: int, name: str, *, num_envs: int, seed: int = 0, novelty: NoveltyTransform | None = None,
                     memory_size: int | None = None, memory_weighting: str = "uniform", epoch_length: int | None = None, **env_kwargs) -> EnvBase:
     """Worker ``worker``'s envs (:func:`~torchrl_adventurer.envs.factory.make_env`
@@ -79,104 +121,178 @@ def make_worker_env(worker: int, name: str, *, num_envs: int, seed: int = 0, nov
     if memory_size is not None and novelty is None:
         raise ValueError("the resettable premise (memory_size) needs a novelty estimator to rank states by")
     env = make_env(name, num_envs=num_envs, seed=seed + 1000 * worker, snapshots=memory_size is not None, batched=True, **env_kwargs)
-    if memory_size is not None:
-        memory = NoveltyMemory(memory_size, weighting=memory_weighting, epoch_length=epoch_length, seed=seed + worker)
-        env.append_transform(Compose(_copy(novelty), ResetToNovelState(memory)))
-    elif novelty is not None:
+    if novelty is not None:
         env.append_transform(_copy(novelty))
+    if memory_size is not None:
+        env.append_transform(ResetToNovelState(NoveltyMemory(memory_size, weighting=memory_weighting, epoch_length=epoch_length,
+                                                             seed=seed + worker)))
     return env
 
 
 def make_collector(env_fn: Callable[[int], EnvBase], actor, *, frames_per_batch: int, total_frames: int, num_workers: int | None = None,
-                   novelty: NoveltyTransform | None = None, device: str = "cpu", ray_collectors: int | None = None,
-                   ray_address: str | None = None):
-    """``env_fn(worker)`` builds a worker's envs (a ``functools.partial`` of
-    :func:`make_worker_env`). ``num_workers=None``: one
-    ``Collector`` in this process. Else a ``MultiSyncCollector`` of
-    ``num_workers`` processes, whose policy weights follow every update through
-    TorchRL's ``SharedMemWeightSyncScheme``; with ``novelty`` (an estimator
-    scoring inside the workers' envs) its weights go to shared memory and the
-    workers are forked, so each in-place optimiser step is what the workers
-    score with next (spawn would send them a stale copy:
-    :meth:`~torchrl_adventurer.novelty.NoveltyEstimator.stale_copy_reason`).
-    ``actor=None``: a uniform-random policy. The policy is feed-forward, so the
-    collectors add none of TorchRL's recurrent-policy transforms.
+                   novelty: NoveltyTransform | None = None, device: str = "cpu", start_method: str | None = None,
+                   ray_collectors: int | None = None, workers_per_collector: int = 1, ray_address: str | None = None):
+    """The collector of a run. ``env_fn(worker)`` builds a worker's envs (a
+    ``functools.partial`` of :func:`make_worker_env`); ``novelty`` is the
+    learner's transform when those envs score novelty (worker-side scoring),
+    else ``None`` (the learner scores the collected batch). ``actor=None``: a
+    uniform-random policy. The policy is feed-forward, so the collectors add
+    none of TorchRL's recurrent-policy transforms.
 
-    ``ray_collectors=N``: TorchRL's ``RayCollector`` with N remote collectors
-    (:class:`RayBatches`), on a local Ray instance sized to this machine or,
-    with ``ray_address`` (``auto``, ``HOST:PORT``), on a running cluster. Its
-    envs must not score novelty (the learner scores the collected batch), and
-    the policy's weights go to the collectors through TorchRL's Ray weight sync
-    at each ``update_policy_weights_()``."""
-    if ray_collectors is not None:
-        if novelty is not None:
-            raise ValueError("on Ray the learner scores the collected batch: give the collectors' envs no NoveltyTransform (novelty=None)")
-        return RayBatches(env_fn, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, num_collectors=ray_collectors,
-                          address=ray_address)
-    if num_workers is None:
+    - ``num_workers=None``, ``ray_collectors=None``: one ``Collector`` in this
+      process; a worker-side estimator is the learner's own.
+    - ``num_workers=N``: a ``MultiSyncCollector`` of N processes, started with
+      TorchRL's start method (``spawn`` unless the program set one), or with
+      ``start_method``, which this sets as the program's global start method
+      (the only one TorchRL 0.15's ``MultiSyncCollector`` reads).
+    - ``ray_collectors=N``: TorchRL's ``RayCollector`` with N remote
+      collectors of ``workers_per_collector`` env processes each, on a local
+      Ray instance sized to this machine or, with ``ray_address`` (``auto``,
+      ``HOST:PORT``), on a running cluster (:class:`SyncedBatches`).
+
+    In the last two, ``update_policy_weights_()`` sends the policy's weights
+    and, with worker-side scoring, the estimator's (parameters and buffers, the
+    input normaliser's statistics among them) to every worker, through the
+    same TorchRL weight-sync scheme: ``MultiProcessWeightSyncScheme``, or
+    ``RayWeightSyncScheme`` on Ray; the workers' collectors are
+    :class:`NoveltyCollector`, whose ``estimator`` attribute (model id
+    :data:`ESTIMATOR_MODEL_ID`) is the one in their env. A worker applies them
+    between two batches, so each batch is collected and scored with one
+    version of both."""
+    if num_workers is None and ray_collectors is None:
         env = env_fn(0)
         actor = RandomPolicy(env.full_action_spec) if actor is None else actor
-        return Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, device=device, storing_device="cpu", env_device="cpu",
-                         auto_register_policy_transforms=False)
+        return Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, device=device, storing_device="cpu",
+                         env_device="cpu", auto_register_policy_transforms=False)
     if actor is None:
-        raise ValueError("a multi-process collector needs a policy (a random one runs in one process: num_workers=None)")
-    if novelty is not None:
-        novelty.estimator.share_memory()
-        torch.multiprocessing.set_start_method("fork", force=True)
-    return MultiSyncCollector(
+        raise ValueError("a multi-process or Ray collector needs a policy (a random one runs in one process: num_workers=None)")
+    estimator = novelty.estimator.sync_copies_by_scheme() if novelty is not None else None
+    if ray_collectors is not None:
+        return SyncedBatches.on_ray(env_fn, actor, estimator, frames_per_batch=frames_per_batch, total_frames=total_frames,
+                                    num_collectors=ray_collectors, workers_per_collector=workers_per_collector, address=ray_address)
+    if start_method is not None:
+        torch.multiprocessing.set_start_method(start_method, force=True)
+    schemes = {"policy": MultiProcessWeightSyncScheme(strategy="tensordict")}
+    if estimator is not None:
+        schemes[ESTIMATOR_MODEL_ID] = scheme = EnvModelSyncScheme(strategy="tensordict")
+        # TorchRL's choice of start method when the program set none
+        ctx = torch.multiprocessing.get_context(torch.multiprocessing.get_start_method(allow_none=True) or "spawn")
+        scheme.init_on_sender(model=estimator, model_id=ESTIMATOR_MODEL_ID, devices=[torch.device("cpu")] * num_workers,
+                              num_workers=num_workers, ctx=ctx)
+    collector = MultiSyncCollector(
         [functools.partial(env_fn, w) for w in range(num_workers)], actor, frames_per_batch=frames_per_batch, total_frames=total_frames,
-        device="cpu", storing_device="cpu", cat_results=0, auto_register_policy_transforms=False,
-        # the recipe calls update_policy_weights_() after each update: workers copy the
-        # new weights between two policy calls, never reading a half-updated policy
-        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+        device="cpu", storing_device="cpu", cat_results=0, auto_register_policy_transforms=False, weight_sync_schemes=schemes,
+        collector_class=NoveltyCollector,
     )
+    return SyncedBatches(collector, {"policy": actor, **({ESTIMATOR_MODEL_ID: estimator} if estimator is not None else {})})
 
 
-class RayBatches:
-    """TorchRL's ``RayCollector`` for PPO: synchronous (one batch from every
-    remote collector per iteration, all collected with the same policy
-    weights), its ``[collectors, envs, T]`` stack laid out ``[num_envs, T]`` as
-    the other collectors lay theirs, and Ray shut down with it.
+class EnvModelSyncScheme(MultiProcessWeightSyncScheme):
+    """``MultiProcessWeightSyncScheme`` for a model inside the workers' envs
+    (the estimator), initialised on the sender before the collector starts:
+    ``MultiSyncCollector`` resolves model ids on itself, and has no env.
 
-    The policy's weights travel through TorchRL's ``RayWeightSyncScheme``,
-    whose process-group send needs contiguous tensors (torchrl 0.15, ray 2.60):
-    the image trunk keeps its conv weights channels-last for speed, so they are
-    made contiguous here (the trunk still runs channels-last inputs)."""
+    A spawned worker unpickles the scheme, which drops its sender state. A
+    forked one inherits it, and TorchRL 0.15's ``register_scheme_receiver``
+    refuses a scheme initialised on both sides (its ``"policy"`` scheme is
+    spared only because the worker sets it up earlier). So in any process
+    but the sender's the scheme reads as uninitialised on the sender, and
+    sets up its receiver from the state pickling would have left."""
 
-    def __init__(self, env_fn: Callable[[int], EnvBase], actor, *, frames_per_batch: int, total_frames: int, num_collectors: int,
-                 address: str | None = None):
+    def init_on_sender(self, *args, **kwargs):
+        self._sender_pid = os.getpid()
+        return super().init_on_sender(*args, **kwargs)
+
+    @property
+    def initialized_on_sender(self) -> bool:
+        return super().initialized_on_sender and getattr(self, "_sender_pid", None) == os.getpid()
+
+    def init_on_receiver(self, *args, **kwargs):
+        if getattr(self, "_sender_pid", os.getpid()) != os.getpid():
+            self.__setstate__(self.__getstate__())  # what spawn's pickling does
+        return super().init_on_receiver(*args, **kwargs)
+
+
+def _parallel_workers(env_fn: Callable[[int], EnvBase], workers: range) -> EnvBase:
+    """The envs of ``workers``, each in a process of one ``ParallelEnv``."""
+    return ParallelEnv(len(workers), [functools.partial(env_fn, w) for w in workers])
+
+
+class SyncedBatches:
+    """A TorchRL multi-process or Ray collector whose
+    ``update_policy_weights_()`` sends every synced model's current weights
+    (the policy's, and the estimator's with worker-side scoring) through its
+    weight-sync schemes: TorchRL's own call without arguments sends the
+    policy's only. Batches come laid out ``[num_envs, T]`` whatever the
+    collector stacks (Ray: ``[collectors, envs, T]``), and :meth:`shutdown`
+    also stops the Ray instance that :meth:`on_ray` started."""
+
+    def __init__(self, collector, models: dict[str, torch.nn.Module], *, owns_ray: bool = False):
+        self.collector, self.models, self._owns_ray = collector, models, owns_ray
+
+    @classmethod
+    def on_ray(cls, env_fn: Callable[[int], EnvBase], actor, estimator=None, *, frames_per_batch: int, total_frames: int,
+               num_collectors: int, workers_per_collector: int = 1, address: str | None = None) -> SyncedBatches:
+        """TorchRL's ``RayCollector``, synchronous (one batch from every remote
+        collector per iteration, all collected with the same weights). With
+        ``workers_per_collector > 1`` each remote collector steps a
+        ``ParallelEnv`` of that many workers' envs (``env_fn(w)`` for its own
+        workers ``w``, so every env keeps its own seed), with learner-side
+        scoring only (a weight-sync scheme reaches one process level).
+
+        ``RayWeightSyncScheme`` sends over gloo, which takes contiguous tensors
+        only (torchrl 0.15, ray 2.60): the image trunk and estimators keep conv
+        weights channels-last for speed, so the synced ones are made
+        contiguous here (the trunk still runs channels-last inputs)."""
         try:
-            import ray  # noqa: F401
+            import ray
             from torchrl.collectors.distributed import RayCollector
+            from torchrl.weight_update import RayWeightSyncScheme
         except ImportError:
             raise ImportError("collector=ray needs Ray: pip install 'torchrl-adventurer[ray]'") from None
-        import os
 
-        if actor is None:
-            raise ValueError("a Ray collector needs a policy")
+        if estimator is not None and workers_per_collector > 1:
+            raise ValueError("worker-side novelty scoring on Ray (resettable=true) needs one env process per remote collector "
+                             "(workers_per_collector=1): the estimator's weight sync reaches the remote collector's own process only")
         for p in actor.parameters():
             p.data = p.data.contiguous()
+        if estimator is not None:  # one scheme for both (NoveltyCollector.policy_and_estimator says why)
+            if estimator.is_image:
+                estimator.use_contiguous_format()
+            models = {POLICY_AND_ESTIMATOR_MODEL_ID: torch.nn.ModuleDict({"policy": actor, "estimator": estimator})}
+        else:
+            models = {"policy": actor}
+        schemes = {model_id: RayWeightSyncScheme(strategy="tensordict") for model_id in models}
+        owns_ray = not ray.is_initialized()
         init = {"address": address} if address else {"num_cpus": os.cpu_count(), "include_dashboard": False, "log_to_driver": False}
-        self.collector = RayCollector(
-            [functools.partial(env_fn, w) for w in range(num_collectors)], actor, frames_per_batch=frames_per_batch, total_frames=total_frames,
-            num_collectors=num_collectors, sync=True, ray_init_config=init, collector_kwargs={"auto_register_policy_transforms": False},
+        n = workers_per_collector
+        env_fns = [functools.partial(env_fn, c) if n == 1 else functools.partial(_parallel_workers, env_fn, range(c * n, (c + 1) * n))
+                   for c in range(num_collectors)]
+        collector = RayCollector(
+            env_fns, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, num_collectors=num_collectors, sync=True,
+            ray_init_config=init, collector_class=NoveltyCollector, collector_kwargs={"auto_register_policy_transforms": False},
+            weight_sync_schemes=schemes,
         )
+        if estimator is not None:  # RayCollector resolves model ids on itself; the estimator lives in the workers' envs
+            schemes[POLICY_AND_ESTIMATOR_MODEL_ID].model = models[POLICY_AND_ESTIMATOR_MODEL_ID]
+        return cls(collector, models, owns_ray=owns_ray)
 
     def __iter__(self):
         for batch in self.collector:
             yield batch.reshape(-1, batch.shape[-1])
 
     def update_policy_weights_(self) -> None:
-        self.collector.update_policy_weights_()
+        self.collector.update_policy_weights_(weights_dict={k: TensorDict.from_module(m).data for k, m in self.models.items()})
 
     def shutdown(self) -> None:
-        import ray
-
         try:
             self.collector.shutdown()
         finally:
-            if ray.is_initialized():
-                ray.shutdown()
+            if self._owns_ray:
+                import ray
+
+                if ray.is_initialized():
+                    ray.shutdown()
 
 
 @torch.no_grad()

@@ -15,8 +15,8 @@ __all__ = ["PPOConfig", "parse_overrides"]
 #: the config's key groups, in the order ``--help`` prints them
 GROUPS = {
     "env": ("env", "layout_seed", "sticky_prob", "max_episode_steps", "clip_reward", "seed"),
-    "collector": ("policy", "total_frames", "num_envs", "rollout_steps", "collector", "vector_env", "num_workers", "num_collectors",
-                  "ray_address", "device"),
+    "collector": ("policy", "total_frames", "num_envs", "rollout_steps", "collector", "vector_env", "num_workers", "mp_start_method",
+                  "num_collectors", "ray_address", "num_workers_per_collector", "device"),
     "novelty": ("novelty", "novelty_kwargs", "alpha", "beta", "gamma_int", "episodic_intrinsic", "intrinsic_norm",
                 "intrinsic_norm_decay", "novelty_epochs", "novelty_fraction", "novelty_minibatches", "obs_norm_warmup",
                 "resettable", "memory_size", "memory_weighting"),
@@ -63,17 +63,25 @@ class PPOConfig:
     rollout_steps: int = 128
     """steps per env per batch (batch = num_envs * rollout_steps)"""
     collector: Literal["single", "multi", "ray"] = "single"
-    """``single``: one Collector; ``multi``: MultiSyncCollector with ``num_workers`` processes; ``ray``:
-    TorchRL's RayCollector with ``num_collectors`` remote collectors (learner-side novelty scoring)"""
+    """``single``: one Collector; ``multi``: MultiSyncCollector with ``num_workers`` processes (workers score
+    novelty); ``ray``: TorchRL's RayCollector with ``num_collectors`` remote collectors (the learner scores the
+    batch; the workers do with ``resettable=true``). Workers get the estimator's and the policy's weights
+    through TorchRL weight-sync schemes after each update"""
     vector_env: bool = True
     """step each collector's envs in one gymnasium ``SyncVectorEnv`` (the same
     rollouts as a ``SerialEnv``, faster)"""
     num_workers: int = 2
+    """``collector=multi``: worker processes, each stepping ``num_envs / num_workers`` envs"""
+    mp_start_method: Literal["fork", "spawn", "forkserver"] | None = None
+    """``collector=multi``: how worker processes start; none: TorchRL's default (spawn, unless the
+    program set a start method)"""
     num_collectors: int = 2
     """``collector=ray``: remote collectors, each stepping ``num_envs / num_collectors`` envs"""
     ray_address: str | None = None
     """``collector=ray``: none starts a local Ray instance sized to this machine; ``auto`` or ``HOST:PORT``
     joins a cluster started with ``ray start --head``"""
+    num_workers_per_collector: int = 1
+    """``collector=ray``: env processes per remote collector (a ``ParallelEnv``; learner-side scoring only)"""
     device: str = "cpu"
     """cpu or cuda (models and updates; envs stay on CPU)"""
     # ---- novelty / intrinsic reward
@@ -149,7 +157,7 @@ class PPOConfig:
             errs.append(f"env={self.env!r} is not one of {', '.join(ENV_NAMES)}")
         if self.novelty != "none" and self.novelty not in estimator_names():
             errs.append(f"novelty={self.novelty!r} is not one of none, {', '.join(estimator_names())}")
-        for name in ("total_frames", "num_envs", "rollout_steps", "num_workers", "num_collectors", "ppo_epochs", "num_minibatches", "checkpoint_every", "novelty_minibatches", "novelty_epochs", "memory_size"):
+        for name in ("total_frames", "num_envs", "rollout_steps", "num_workers", "num_collectors", "num_workers_per_collector", "ppo_epochs", "num_minibatches", "checkpoint_every", "novelty_minibatches", "novelty_epochs", "memory_size"):
             if getattr(self, name) <= 0:
                 errs.append(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("alpha", "gamma_ext", "gamma_int", "lmbda", "sticky_prob"):
@@ -173,11 +181,16 @@ class PPOConfig:
             errs.append("resettable=true needs a novelty estimator (novelty=none has no novelty to rank states by)")
         if self.eval_every < 0 or self.eval_max_steps <= 0:
             errs.append("eval_every must be >= 0 and eval_max_steps > 0")
-        if self.collector == "ray" and self.num_envs % self.num_collectors:
-            errs.append(f"num_envs={self.num_envs} must be a multiple of num_collectors={self.num_collectors}")
-        if self.collector == "ray" and self.resettable:
-            errs.append("resettable=true with collector=ray needs worker-side scoring with the estimator's weights synced to the "
-                        "workers, which is not built yet: use collector=single or multi")
+        ray_workers = self.num_collectors * self.num_workers_per_collector
+        if self.collector == "ray" and self.num_envs % ray_workers:
+            errs.append(f"num_envs={self.num_envs} must be a multiple of num_collectors * num_workers_per_collector = {ray_workers}")
+        if self.collector == "ray" and self.resettable and self.num_workers_per_collector > 1:
+            errs.append("resettable=true with collector=ray scores novelty in the remote collectors, whose estimator weights "
+                        "reach their own process only: set num_workers_per_collector=1 (and raise num_collectors)")
+        if self.collector != "ray" and (self.ray_address is not None or self.num_workers_per_collector != 1):
+            errs.append("ray_address and num_workers_per_collector are collector=ray keys: set collector=ray")
+        if self.collector != "multi" and self.mp_start_method is not None:
+            errs.append("mp_start_method is a collector=multi key: set collector=multi")
         if self.collector == "multi" and self.num_envs % self.num_workers:
             errs.append(f"num_envs={self.num_envs} must be a multiple of num_workers={self.num_workers}")
         if (self.num_envs * self.rollout_steps) % self.num_minibatches:

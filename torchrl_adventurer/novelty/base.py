@@ -138,7 +138,25 @@ class NoveltyEstimator(nn.Module):
         recipe = getattr(self, "_recipe", None)
         if recipe is None:
             return super().__reduce__()
-        return (_rebuild, (recipe, self.state_dict(), self._home_pid))
+        return (_rebuild, (recipe, self.state_dict(), self._home_pid, self.weight_synced, getattr(self, "_channels_last", False)))
+
+    @property
+    def weight_synced(self) -> bool:
+        """Whether copies of this estimator in other processes receive the
+        trainer's weights through a TorchRL weight-sync scheme (see
+        :meth:`sync_copies_by_scheme`)."""
+        return getattr(self, "_weight_synced", False)
+
+    def sync_copies_by_scheme(self) -> NoveltyEstimator:
+        """Declare that every copy sent to another process (a collector worker,
+        a Ray actor) is kept current by a TorchRL weight-sync scheme that sends
+        it this estimator's parameters and buffers, the input normaliser's
+        statistics among them, after each update: such copies are not stale
+        (:meth:`stale_copy_reason`), and are never trained or re-normalised
+        where they score. :func:`~torchrl_adventurer.collection.make_collector`
+        calls it when it registers the scheme. Returns ``self``."""
+        self._weight_synced = True
+        return self
 
     def stale_copy_reason(self) -> str | None:
         """Why this estimator, in this process, may not follow the updates the
@@ -148,9 +166,10 @@ class NoveltyEstimator(nn.Module):
         it if its weights and normaliser are in shared memory
         (``share_memory()`` before the fork). A worker started by ``spawn``
         unpickles a copy of its own, even of shared weights (measured with
-        TorchRL 0.15's ``ParallelEnv``)."""
+        TorchRL 0.15's ``ParallelEnv``). Any copy is current if a weight-sync
+        scheme sends it the updates (:meth:`sync_copies_by_scheme`)."""
         pid = os.getpid()
-        if pid == self._home_pid:
+        if pid == self._home_pid or self.weight_synced:
             return None
         if getattr(self, "_unpickled_in", None) == pid:
             return "it was sent to this process by value: a spawned worker unpickles its own copy, even of shared weights"
@@ -167,6 +186,16 @@ class NoveltyEstimator(nn.Module):
         of ``__init__``, before any ``share_memory()``. Inputs may stay NCHW."""
         if self.is_image:
             self.to(memory_format=torch.channels_last)
+            self._channels_last = True
+
+    def use_contiguous_format(self) -> NoveltyEstimator:
+        """Store conv weights contiguous (NCHW) again, here and in every copy
+        unpickled from this one: TorchRL's ``RayWeightSyncScheme`` sends and
+        receives tensors over gloo, which takes contiguous tensors only
+        (torchrl 0.15, ray 2.60). Returns ``self``."""
+        self.to(memory_format=torch.contiguous_format)
+        self._channels_last = False
+        return self
 
     # ------------------------------------------------------------------ input
     def check_obs(self, obs: torch.Tensor) -> None:
@@ -474,12 +503,16 @@ def make_estimator(name: str, observation_shape: Sequence[int], **kwargs) -> Nov
     return estimator
 
 
-def _rebuild(recipe: tuple, state: dict, home_pid: int) -> NoveltyEstimator:
-    """Unpickle an estimator that :func:`make_estimator` built: build it again, load its state."""
+def _rebuild(recipe: tuple, state: dict, home_pid: int, weight_synced: bool = False, channels_last: bool = False) -> NoveltyEstimator:
+    """Unpickle an estimator that :func:`make_estimator` built: build it again
+    (in the memory format of the original), load its state."""
     name, shape, kwargs = recipe
     estimator = make_estimator(name, shape, **kwargs)
+    if getattr(estimator, "_channels_last", False) and not channels_last:
+        estimator.use_contiguous_format()
     estimator.load_state_dict(state)
     estimator._home_pid = home_pid
+    estimator._weight_synced = weight_synced
     if os.getpid() != home_pid:
         estimator._unpickled_in = os.getpid()
     return estimator
