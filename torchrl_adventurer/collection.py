@@ -21,6 +21,7 @@ from torchrl.weight_update import MultiProcessWeightSyncScheme
 from .envs.factory import TaskSpec, make_env
 from .envs.intrinsic import NoveltyTransform
 from .envs.memory import NoveltyMemory, ResetToNovelState
+from .envs.snapshot import set_ray_weight_sync_timeout
 from .novelty import make_estimator
 
 __all__ = ["ESTIMATOR_MODEL_ID", "NoveltyCollector", "POLICY_AND_ESTIMATOR_MODEL_ID", "SyncedBatches", "evaluate_policy", "make_collector", "make_novelty", "make_worker_env", "warm_up_normalizer"]
@@ -83,6 +84,10 @@ class NoveltyCollector(Collector):
     ``RayCollector`` splits model ids on dots when it connects the remote
     receivers (``cascade_execute(f"_receiver_schemes['{model_id}'].connect")``),
     and the transform's index changes with the resettable premise."""
+
+    def __init__(self, *args, **kwargs):
+        set_ray_weight_sync_timeout()  # a remote collector's side of the Ray weight sync
+        super().__init__(*args, **kwargs)
 
     @property
     def policy_and_estimator(self) -> torch.nn.ModuleDict:
@@ -263,6 +268,7 @@ class SyncedBatches:
         else:
             models = {"policy": actor}
         schemes = {model_id: RayWeightSyncScheme(strategy="tensordict") for model_id in models}
+        set_ray_weight_sync_timeout()
         owns_ray = not ray.is_initialized()
         init = {"address": address} if address else {"num_cpus": os.cpu_count(), "include_dashboard": False, "log_to_driver": False}
         n = workers_per_collector

@@ -225,7 +225,8 @@ def test_reset_to_novel_state_on_a_plain_ale_gym_env_with_torchrl_frame_transfor
 
 def test_private_reaches_are_pinned_to_the_versions_they_were_written_for():
     """snapshot.py is the one adapter over TorchRL's and gymnasium's internals
-    (GymWrapper._env, TimeLimit._elapsed_steps, MujocoRobotEnv._get_obs): when
+    (GymWrapper._env, TimeLimit._elapsed_steps, MujocoRobotEnv._get_obs, the Ray
+    weight-sync timeout): when
     a version moves, re-check those reaches and bump WRITTEN_FOR."""
     import importlib.metadata as md
 
@@ -243,6 +244,14 @@ def test_private_reaches_are_pinned_to_the_versions_they_were_written_for():
 
     g = gym_env_of(env)
     assert isinstance(g, gym.Env)
+    from datetime import timedelta
+
+    from torchrl.weight_update import _ray
+
+    from torchrl_adventurer.envs.snapshot import set_ray_weight_sync_timeout
+
+    set_ray_weight_sync_timeout(600)
+    assert _ray._DIST_TIMEOUT == timedelta(seconds=600)  # read when TorchRL builds a Ray weight-sync process group
     tl = g
     while not isinstance(tl, gym.wrappers.TimeLimit):
         tl = tl.env

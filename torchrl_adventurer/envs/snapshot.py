@@ -33,7 +33,10 @@ TorchRL or gymnasium goes through the functions of this module, and
 (:data:`WRITTEN_FOR`): ``GymWrapper._env`` (TorchRL keeps the gymnasium env
 there and has no public accessor), ``TimeLimit._elapsed_steps`` (gymnasium has
 no setter) and ``MujocoRobotEnv._get_obs`` (gymnasium-robotics computes the
-observation of the current MuJoCo state nowhere else).
+observation of the current MuJoCo state nowhere else). One reach is not about
+envs but lives here so that there is one adapter: :func:`set_ray_weight_sync_timeout`
+(``torchrl.weight_update._ray._DIST_TIMEOUT``, a fixed 60 s that a loaded
+machine exceeds while Ray starts the scheme's rendezvous actor).
 """
 
 from __future__ import annotations
@@ -49,7 +52,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 
 __all__ = [
     "WRITTEN_FOR", "SnapshotError", "decode_state", "elapsed_steps", "encode_state", "gym_env_of", "gym_sub_envs", "restore",
-    "set_elapsed_steps", "snapshot", "snapshot_owner",
+    "set_elapsed_steps", "set_ray_weight_sync_timeout", "snapshot", "snapshot_owner",
 ]
 
 #: The versions the private reaches of this module were written and tested for.
@@ -63,6 +66,27 @@ class SnapshotError(TypeError):
 
 
 # ---------------------------------------------------------------- private reaches
+#: how long ``RayWeightSyncScheme``'s rendezvous and transfers may take; TorchRL 0.15 fixes 60 s
+RAY_WEIGHT_SYNC_TIMEOUT_S = 600.0
+
+
+def set_ray_weight_sync_timeout(seconds: float = RAY_WEIGHT_SYNC_TIMEOUT_S) -> None:
+    """Let TorchRL's ``RayWeightSyncScheme`` wait ``seconds`` for its gloo
+    rendezvous and transfers, in this process. TorchRL 0.15 fixes 60 s
+    (``torchrl.weight_update._ray._DIST_TIMEOUT``, read when a process group
+    is built), and on 2 loaded cores (an exploration grid beside a Ray run)
+    the remote collectors' connect took longer: the sender raised
+    ``DistStoreError: wait timeout after 60000ms``. Call it on the sender and
+    in each remote collector (:class:`~torchrl_adventurer.collection.NoveltyCollector` does)."""
+    from datetime import timedelta
+
+    from torchrl.weight_update import _ray
+
+    if not isinstance(getattr(_ray, "_DIST_TIMEOUT", None), timedelta):
+        raise RuntimeError("torchrl.weight_update._ray._DIST_TIMEOUT is gone: re-check set_ray_weight_sync_timeout against this TorchRL")
+    _ray._DIST_TIMEOUT = timedelta(seconds=seconds)
+
+
 def gym_env_of(env: Any) -> gym.Env:
     """The gymnasium env (or vector env) under a TorchRL ``GymWrapper``, a
     ``TransformedEnv`` around one, or ``env`` itself if it is a gymnasium env."""
