@@ -24,7 +24,7 @@ from torchrl_adventurer.checkpoint import Checkpointer, truncate_csv_logs
 from torchrl_adventurer.collection import (evaluate_policy, make_collector, make_novelty, make_worker_env,
                                            warm_up_normalizer)
 from torchrl_adventurer.config import parse_cli, parse_overrides
-from torchrl_adventurer.envs import IntrinsicReturnNorm, IntrinsicRewardNorm
+from torchrl_adventurer.envs import IntrinsicReturnNorm, IntrinsicRewardNorm, replace_nonfinite_novelty
 from torchrl_adventurer.envs.factory import make_env, make_single_env, task_spec
 from torchrl_adventurer.metrics import ExplorationMetrics, Familiarity, advantage_logs, intrinsic_logs
 from torchrl_adventurer.models import make_models
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> Path:
     gae = DualGAE(critic, gamma_ext=cfg.gamma_ext, gamma_int=cfg.gamma_int, lmbda=cfg.lmbda, beta=beta,
                   episodic_intrinsic=cfg.episodic_intrinsic, shifted=True)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.lr, eps=1e-5)
-    trainer = NoveltyTrainer(novelty.estimator) if novelty else None
+    trainer = NoveltyTrainer(novelty.estimator, lr=cfg.novelty_lr, max_consecutive_failures=cfg.novelty_max_failures) if novelty else None
     metrics, familiarity = ExplorationMetrics(), Familiarity()
 
     # checkpoints: the stateful parts, and what a checkpoint must come from to resume this run
@@ -100,7 +100,9 @@ def main(argv: list[str] | None = None) -> Path:
         """Intrinsic reward, two-stream GAE, PPO epochs, estimator update (Algorithm 1)."""
         logs: dict[str, float] = {}
         if novelty:
-            batch = reward_norm(novelty(batch))  # scored unless the envs did it; Eq. 5 (or RND's) once per batch
+            batch = novelty(batch)  # scored unless the envs did it
+            logs["novelty/nonfinite_scores"] = float(replace_nonfinite_novelty(batch))
+            batch = reward_norm(batch)  # Eq. 5 (or RND's), statistics updated once per batch
             logs.update(intrinsic_logs(batch), **familiarity.heldout(batch["next", "novelty"]))
         else:
             batch["next", "intrinsic_reward"] = torch.zeros_like(batch["next", "reward"])

@@ -199,3 +199,30 @@ def test_recipe_command_line_help_and_bad_keys():
     bad = subprocess.run([*script, "evn=montezuma"], cwd=root, capture_output=True, text=True)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
     assert bad.stderr.strip().splitlines() == [bad.stderr.strip()] and "unknown config key 'evn'" in bad.stderr
+
+
+def test_a_diverging_estimator_does_not_end_the_run(tmp_path, monkeypatch):
+    """novelty_lr=1e10 makes every estimator update non-finite: each is rolled
+    back and counted, the run completes, and every intrinsic reward that
+    reaches DualGAE is finite; with novelty_max_failures=2 the run stops with
+    an error that says why."""
+    from torchrl_adventurer.novelty import NonFiniteUpdate
+
+    recipe = _recipe()
+    seen = []
+
+    class CheckedDualGAE(recipe.DualGAE):
+        def forward(self, tensordict, *args, **kwargs):
+            seen.append(bool(torch.isfinite(tensordict["next", "intrinsic_reward"]).all()))
+            return super().forward(tensordict, *args, **kwargs)
+
+    monkeypatch.setattr(recipe, "DualGAE", CheckedDualGAE)
+    out = recipe.main([*TINY, f"output_dir={tmp_path / 'run'}", SMALL_NETS, "env=multiroom", "novelty_lr=1e10", "novelty_max_failures=1000",
+                       "total_frames=192"])
+    rows = (out / "csv" / "scalars" / "novelty" / "skipped_updates.csv").read_text().splitlines()
+    assert [float(r.split(",")[1]) for r in rows] == [1.0, 1.0, 1.0]  # every batch's update rolled back, and the run went on
+    assert load_checkpoint(out / "checkpoint.pt")["counters"]["frames"] == 192
+    assert seen == [True] * 3
+    with pytest.raises(NonFiniteUpdate, match="2 estimator updates in a row were rolled back"):
+        recipe.main([*TINY, f"output_dir={tmp_path / 'stop'}", SMALL_NETS, "env=multiroom", "novelty_lr=1e10", "novelty_max_failures=2",
+                     "total_frames=192"])

@@ -18,7 +18,8 @@ GROUPS = {
     "collector": ("policy", "total_frames", "num_envs", "rollout_steps", "collector", "vector_env", "num_workers", "mp_start_method",
                   "num_collectors", "ray_address", "num_workers_per_collector", "device"),
     "novelty": ("novelty", "novelty_kwargs", "alpha", "beta", "gamma_int", "episodic_intrinsic", "intrinsic_norm",
-                "intrinsic_norm_decay", "novelty_epochs", "novelty_fraction", "novelty_minibatches", "obs_norm_warmup",
+                "intrinsic_norm_decay", "novelty_epochs", "novelty_fraction", "novelty_minibatches", "novelty_lr",
+                "novelty_max_failures", "obs_norm_warmup",
                 "resettable", "memory_size", "memory_weighting"),
     "ppo": ("lr", "gamma_ext", "lmbda", "ppo_epochs", "num_minibatches", "clip_epsilon", "entropy_coef", "critic_coef", "max_grad_norm"),
     "logging": ("output_dir", "logger", "progress", "eval_every", "eval_max_steps", "checkpoint_every", "resume"),
@@ -110,6 +111,10 @@ class PPOConfig:
     """fraction of each batch the estimator trains on per pass (RND: 25 %)"""
     novelty_minibatches: int = 4
     """estimator steps per pass (CleanRL: one per PPO minibatch)"""
+    novelty_lr: float | None = None
+    """the estimator's Adam learning rate; none: the estimator's own defaults per parameter group"""
+    novelty_max_failures: int = 10
+    """estimator updates in a row that may be rolled back for a non-finite loss or gradient before the run stops"""
     obs_norm_warmup: int = 6400
     """random-agent steps per env that fill the estimator's input normaliser
     before the first scored batch (RND / CleanRL: 50 x 128); not counted in
@@ -157,7 +162,8 @@ class PPOConfig:
             errs.append(f"env={self.env!r} is not one of {', '.join(ENV_NAMES)}")
         if self.novelty != "none" and self.novelty not in estimator_names():
             errs.append(f"novelty={self.novelty!r} is not one of none, {', '.join(estimator_names())}")
-        for name in ("total_frames", "num_envs", "rollout_steps", "num_workers", "num_collectors", "num_workers_per_collector", "ppo_epochs", "num_minibatches", "checkpoint_every", "novelty_minibatches", "novelty_epochs", "memory_size"):
+        for name in ("total_frames", "num_envs", "rollout_steps", "num_workers", "num_collectors", "num_workers_per_collector", "ppo_epochs", "num_minibatches", "checkpoint_every", "novelty_minibatches", "novelty_epochs", "memory_size",
+                     "novelty_max_failures"):
             if getattr(self, name) <= 0:
                 errs.append(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("alpha", "gamma_ext", "gamma_int", "lmbda", "sticky_prob"):
@@ -165,6 +171,8 @@ class PPOConfig:
                 errs.append(f"{name} must lie in [0, 1], got {getattr(self, name)}")
         if not 0.0 < self.novelty_fraction <= 1.0:
             errs.append(f"novelty_fraction must lie in (0, 1], got {self.novelty_fraction}")
+        if self.novelty_lr is not None and not self.novelty_lr > 0:
+            errs.append(f"novelty_lr must be positive, or none (the estimator's defaults), got {self.novelty_lr}")
         if self.beta < 0 or self.lr <= 0:
             errs.append("beta must be >= 0 and lr > 0")
         if self.max_episode_steps is not None and self.max_episode_steps <= 0:

@@ -159,3 +159,55 @@ def test_estimators_pickle_through_their_recipe_spectral_norm_included(name):
     copy = pickle.loads(pickle.dumps(est))  # torch alone refuses parametrized modules (BiGAN's spectral norm)
     torch.testing.assert_close(copy.score(x), est.score(x))
     assert copy.stale_copy_reason() is None  # unpickled in the process that built it
+
+
+@pytest.mark.parametrize("name", ["bigan", "rnd"])
+def test_a_diverging_update_is_rolled_back_and_skipped(name):
+    """A huge learning rate makes the second step's losses NaN: update() undoes
+    the whole update (weights, normaliser and Adam state as before it), counts
+    it, and gives up only after max_consecutive_failures in a row."""
+    from torchrl_adventurer.novelty import NonFiniteUpdate
+
+    est = make_estimator(name, (1, 28, 28), latent_dim=8, hidden=32, channels=(8, 8, 8))
+    trainer = NoveltyTrainer(est, lr=1e10, max_consecutive_failures=3)
+    data = torch.randint(0, 255, (256, 1, 28, 28), dtype=torch.uint8)
+    scores = est.score(data)
+    est.update_normalizer(data)  # update() folds the batch in first: its statistics are kept, not rolled back
+    trainer.update_normalizer = False
+    weights = {k: v.clone() for k, v in est.state_dict().items()}
+    sane = dict(weights)
+    optim = [opt.state_dict()["state"] for opt in trainer.optimizers.values()]
+    for attempt in (1, 2):
+        logs = trainer.update(data)
+        assert logs["skipped_updates"] == 1.0 and logs["steps"] == 0.0 and logs["familiarity_drop"] == 0.0
+        assert trainer.skipped_updates == attempt == trainer.consecutive_failures
+        for k, v in est.state_dict().items():
+            torch.testing.assert_close(v, weights[k])  # every weight and buffer as before the update
+        assert [opt.state_dict()["state"] for opt in trainer.optimizers.values()] == optim == [{}] * len(optim)
+    assert torch.isfinite(est.score(data)).all() and not torch.equal(est.score(data), scores)  # the normaliser moved
+    with pytest.raises(NonFiniteUpdate, match="3 estimator updates in a row were rolled back .*max_consecutive_failures=3"):
+        trainer.update(data)
+    trainer.step(data[:64])  # the first step at this rate is still finite ...
+    weights = {k: v.clone() for k, v in est.state_dict().items()}
+    with pytest.raises(NonFiniteUpdate, match="non-finite estimator loss or gradient in group"):
+        trainer.step(data[:64])  # ... the second is not, and a direct step undoes itself
+    for k, v in est.state_dict().items():
+        torch.testing.assert_close(v, weights[k])
+    est.load_state_dict(sane)
+    good = NoveltyTrainer(est, max_consecutive_failures=3)
+    good.consecutive_failures = 2
+    assert good.update(data)["skipped_updates"] == 0.0 and good.consecutive_failures == 0  # a finite update resets the count
+
+
+def test_nonfinite_novelty_is_replaced_before_the_normaliser():
+    from tensordict import TensorDict
+
+    from torchrl_adventurer.envs import IntrinsicRewardNorm, replace_nonfinite_novelty
+
+    batch = TensorDict({"next": {"novelty": torch.tensor([[1.0], [float("nan")], [3.0], [float("inf")]]), "reward": torch.zeros(4, 1)}}, [4])
+    with pytest.raises(ValueError, match="non-finite novelty"):
+        IntrinsicRewardNorm()(batch.clone())
+    assert replace_nonfinite_novelty(batch) == 2
+    assert batch["next", "novelty"].flatten().tolist() == [1.0, 2.0, 3.0, 2.0]
+    assert torch.isfinite(IntrinsicRewardNorm()(batch)["next", "intrinsic_reward"]).all()
+    assert replace_nonfinite_novelty(batch) == 0

@@ -2,11 +2,11 @@
 
 from .frames import AreaResize
 from .memory import EnvSnapshot, NoveltyMemory, ResetToNovelState
-from .intrinsic import IntrinsicRewardNorm, NoveltyTransform
+from .intrinsic import IntrinsicRewardNorm, NoveltyTransform, replace_nonfinite_novelty
 from .return_norm import IntrinsicReturnNorm
 from .snapshot import SnapshotError, restore, snapshot
 
 __all__ = [
     "AreaResize", "EnvSnapshot", "IntrinsicReturnNorm", "IntrinsicRewardNorm", "NoveltyMemory", "NoveltyTransform", "ResetToNovelState",
-    "SnapshotError", "restore", "snapshot",
+    "SnapshotError", "replace_nonfinite_novelty", "restore", "snapshot",
 ]

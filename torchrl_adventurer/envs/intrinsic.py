@@ -15,7 +15,7 @@ from ..novelty.base import NoveltyEstimator
 from .. import keys as K
 from ..stats import fold_moments
 
-__all__ = ["NoveltyTransform", "IntrinsicRewardNorm"]
+__all__ = ["NoveltyTransform", "IntrinsicRewardNorm", "replace_nonfinite_novelty"]
 
 
 def _one_key(keys: Sequence[NestedKey] | None, default: NestedKey, what: str, cls: str) -> list[NestedKey]:
@@ -177,6 +177,24 @@ class NoveltyTransform(Transform):
         batch = spec.shape[: spec.ndim - n]
         observation_spec[self.out_keys[0]] = Unbounded(shape=(*batch, 1), dtype=torch.float32, device=spec.device)
         return observation_spec
+
+
+def replace_nonfinite_novelty(batch: TensorDictBase, key: NestedKey = ("next", K.NOVELTY)) -> int:
+    """Replace the non-finite novelty scores of a collected batch, in place, by
+    the mean of its finite ones (0 if none is finite), and return how many
+    there were. The intrinsic-reward normalisers refuse non-finite novelty
+    (they would carry it into their running statistics for good); a run
+    calls this before them, so that a bad score costs one state's bonus, not
+    the run, and never reaches PPO. Scores are finite as long as the
+    estimator's weights are, which :class:`~torchrl_adventurer.novelty.NoveltyTrainer`
+    keeps by rolling back non-finite updates."""
+    novelty = batch.get(key)
+    bad = ~torch.isfinite(novelty)
+    n = int(bad.sum())
+    if n:
+        fill = novelty[~bad].mean() if n < novelty.numel() else novelty.new_zeros(())
+        batch.set(key, torch.where(bad, fill, novelty))
+    return n
 
 
 class _RunningNorm(Transform):

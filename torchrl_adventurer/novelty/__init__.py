@@ -3,7 +3,7 @@
 Registered names: ``bigan``, ``bigan_lg``, ``bigan_ld``, ``rnd``, ``vae``, ``gaex``.
 """
 
-from .base import NoveltyEstimator, NoveltyTrainer, RunningObsNorm, estimator_names, make_estimator, register_estimator
+from .base import NonFiniteUpdate, NoveltyEstimator, NoveltyTrainer, RunningObsNorm, estimator_names, make_estimator, register_estimator
 from .bigan import BiGANNovelty
 from .gaex import GAEXNovelty
 from .rnd import RNDNovelty
@@ -12,6 +12,7 @@ from .vae import VAENovelty
 __all__ = [
     "BiGANNovelty",
     "GAEXNovelty",
+    "NonFiniteUpdate",
     "NoveltyEstimator",
     "NoveltyTrainer",
     "RNDNovelty",

@@ -19,6 +19,7 @@ or a user fits any estimator in a few lines::
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -308,6 +309,10 @@ class NoveltyEstimator(nn.Module):
         return f"observation_shape={self.observation_shape}"
 
 
+class NonFiniteUpdate(FloatingPointError):
+    """An estimator update met a non-finite loss or gradient (and was rolled back)."""
+
+
 class NoveltyTrainer:
     """Fits a :class:`NoveltyEstimator`: one optimiser per parameter group.
 
@@ -329,6 +334,16 @@ class NoveltyTrainer:
             many observations (RND trains on 25 % of each batch).
         update_normalizer: fold each batch into the estimator's input normaliser.
         max_grad_norm: gradient-norm clip per group (``None``: no clipping).
+        max_consecutive_failures: how many :meth:`update` calls in a row may
+            meet a non-finite loss or gradient before the trainer gives up.
+
+    A non-finite loss or gradient is never stepped on. :meth:`update` then
+    rolls the estimator and the optimisers back to where they were before the
+    update, skips the batch (``skipped_updates`` in its logs, 1 for a skipped
+    batch) and goes on: a diverging estimator costs that batch's training, not
+    the run. Only ``max_consecutive_failures`` skipped batches in a row raise
+    :class:`NonFiniteUpdate`. A direct :meth:`step` rolls back its own step and
+    raises :class:`NonFiniteUpdate` at once.
     """
 
     def __init__(
@@ -340,9 +355,15 @@ class NoveltyTrainer:
         batch_size: int | None = None,
         update_normalizer: bool = True,
         max_grad_norm: float | None = 10.0,
+        max_consecutive_failures: int = 10,
     ):
         if not isinstance(estimator, NoveltyEstimator):
             raise TypeError(f"NoveltyTrainer needs a NoveltyEstimator, got {type(estimator).__name__}")
+        if max_consecutive_failures <= 0:
+            raise ValueError(f"max_consecutive_failures must be positive, got {max_consecutive_failures}")
+        self.max_consecutive_failures = max_consecutive_failures
+        #: batches :meth:`update` skipped (non-finite loss or gradient), in all and in a row
+        self.skipped_updates, self.consecutive_failures = 0, 0
         if batch_size is not None and batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {batch_size}")
         self.estimator = estimator
@@ -369,11 +390,30 @@ class NoveltyTrainer:
         #: novelty, after the last :meth:`update`, of (up to 256) states it trained on
         self.trained_scores: torch.Tensor | None = None
 
+    def _snapshot(self) -> tuple[dict, dict]:
+        """The estimator's and the optimisers' state, copied: what a rollback restores."""
+        return copy.deepcopy(self.estimator.state_dict()), copy.deepcopy(self.state_dict())
+
+    def _restore(self, snapshot: tuple[dict, dict]) -> None:
+        self.estimator.load_state_dict(snapshot[0])
+        self.load_state_dict(snapshot[1])
+
     def step(self, obs: torch.Tensor, *, update_normalizer: bool | None = None) -> dict[str, float]:
         """One update on a batch (every parameter group once, in order).
 
         ``update_normalizer`` overrides the trainer's setting for this call
-        (:meth:`update` folds the whole batch in once, then steps without)."""
+        (:meth:`update` folds the whole batch in once, then steps without).
+        On a non-finite loss or gradient the step is undone and
+        :class:`NonFiniteUpdate` raised."""
+        snapshot = self._snapshot()
+        try:
+            return self._step(obs, update_normalizer=update_normalizer)
+        except NonFiniteUpdate:
+            self._restore(snapshot)
+            raise
+
+    def _step(self, obs: torch.Tensor, *, update_normalizer: bool | None = None) -> dict[str, float]:
+        """:meth:`step` without its rollback (:meth:`update` rolls back the whole update)."""
         est = self.estimator
         est.check_obs(obs)
         obs = obs.reshape(-1, *est.observation_shape)
@@ -391,17 +431,20 @@ class NoveltyTrainer:
             opt = self.optimizers[name]
             opt.zero_grad(set_to_none=True)
             total.backward(inputs=params)
+            # the total norm, clipped to max_grad_norm (inf: measured only)
+            gn = nn.utils.clip_grad_norm_(params, self.max_grad_norm if self.max_grad_norm is not None else math.inf)
+            if not (torch.isfinite(total) and torch.isfinite(gn)):
+                est.train(was_training)
+                terms = {k: float(v.detach()) for k, v in losses.items()}
+                raise NonFiniteUpdate(f"non-finite estimator loss or gradient in group {name!r} (losses {terms}, "
+                                      f"gradient norm {float(gn)}): lower the estimator's learning rate or check the inputs")
             if self.max_grad_norm is not None:
-                gn = nn.utils.clip_grad_norm_(params, self.max_grad_norm)
                 logs[f"grad_norm_{name}"] = float(gn)
             opt.step()
             for k, v in losses.items():
                 logs[k] = float(v.detach())
         est.on_train_step()
         est.train(was_training)
-        bad = [k for k, v in logs.items() if not math.isfinite(v)]
-        if bad:
-            raise FloatingPointError(f"non-finite estimator losses {bad}: lower the learning rate or check the inputs")
         return logs
 
     def update(
@@ -428,11 +471,13 @@ class NoveltyTrainer:
         RND's novelty of the trained states by 0.02 sd; 16 steps of 64 by 0.2
         sd (``benchmarks/familiarity.py``).
 
-        Returns the losses averaged over the steps, ``steps`` and
-        ``familiarity_drop``: how much the update lowered the novelty of the
-        states it trained on, in units of their score std before the update
-        (up to 256 of them are scored before and after; the scores after are
-        kept as :attr:`trained_scores`, for a comparison with fresh states).
+        Returns the losses averaged over the steps, ``steps``,
+        ``skipped_updates`` (1 if a non-finite loss or gradient rolled the
+        update back, then ``steps`` is 0) and ``familiarity_drop``: how much
+        the update lowered the novelty of the states it trained on, in units of
+        their score std before the update (up to 256 of them are scored before
+        and after; the scores after are kept as :attr:`trained_scores`, for a
+        comparison with fresh states).
         """
         if not 0.0 < fraction <= 1.0:
             raise ValueError(f"fraction must lie in (0, 1], got {fraction}")
@@ -451,16 +496,29 @@ class NoveltyTrainer:
         subsets = [torch.randperm(n, generator=generator)[:k] for _ in range(epochs)]
         probe = states[subsets[0][:256]]  # states the update trains on
         before = est.score(probe)
+        snapshot = self._snapshot()
         totals: dict[str, float] = {}
         steps = 0
-        for sub in subsets:
-            for idx in sub.split(size):
-                for key, v in self.step(states[idx], update_normalizer=False).items():
-                    totals[key] = totals.get(key, 0.0) + v
-                steps += 1
+        try:
+            for sub in subsets:
+                for idx in sub.split(size):
+                    for key, v in self._step(states[idx], update_normalizer=False).items():
+                        totals[key] = totals.get(key, 0.0) + v
+                    steps += 1
+        except NonFiniteUpdate as err:
+            self._restore(snapshot)
+            self.skipped_updates += 1
+            self.consecutive_failures += 1
+            if self.consecutive_failures >= self.max_consecutive_failures:
+                raise NonFiniteUpdate(f"{self.consecutive_failures} estimator updates in a row were rolled back (the last: {err}); "
+                                      f"giving up after max_consecutive_failures={self.max_consecutive_failures}") from err
+            totals, steps = {}, 0
+        else:
+            self.consecutive_failures = 0
         self.trained_scores = est.score(probe)
         logs = {key: v / steps for key, v in totals.items()}
         logs["steps"] = float(steps)
+        logs["skipped_updates"] = float(steps == 0)
         drop = (before - self.trained_scores).mean() / before.std().clamp_min(1e-8) if probe.shape[0] > 1 else torch.zeros(())
         logs["familiarity_drop"] = float(drop)
         return logs
