@@ -20,7 +20,7 @@ import tqdm
 from torchrl.objectives import ClipPPOLoss
 from torchrl.record.loggers import get_logger
 
-from torchrl_adventurer.checkpoint import Checkpointer, truncate_csv_logs
+from torchrl_adventurer.checkpoint import CheckpointError, Checkpointer, StopSignals, truncate_csv_logs
 from torchrl_adventurer.collection import (evaluate_policy, make_collector, make_novelty, make_worker_env,
                                            warm_up_normalizer)
 from torchrl_adventurer.config import parse_cli, parse_overrides
@@ -36,8 +36,12 @@ from torchrl_adventurer.plotting import plot_run_pictures
 def main(argv: list[str] | None = None) -> Path:
     cfg = parse_cli(sys.argv[1:]) if argv is None else parse_overrides(argv)
     out = Path(cfg.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    except OSError as e:
+        why = f"output_dir={out} is not writable ({e.strerror}): the run could keep no checkpoint or log there"
+        raise CheckpointError(e.errno, why) from e
     torch.manual_seed(cfg.seed)
     task, env_kwargs = task_spec(cfg.env), cfg.env_kwargs()
 
@@ -59,7 +63,8 @@ def main(argv: list[str] | None = None) -> Path:
     gae = DualGAE(critic, gamma_ext=cfg.gamma_ext, gamma_int=cfg.gamma_int, lmbda=cfg.lmbda, beta=beta,
                   episodic_intrinsic=cfg.episodic_intrinsic, shifted=True)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.lr, eps=1e-5)
-    trainer = NoveltyTrainer(novelty.estimator, lr=cfg.novelty_lr, max_consecutive_failures=cfg.novelty_max_failures) if novelty else None
+    trainer = (NoveltyTrainer(novelty.estimator, lr=cfg.novelty_lr, max_consecutive_failures=cfg.novelty_max_failures)
+               if novelty else None)
     metrics, familiarity = ExplorationMetrics(), Familiarity()
 
     # checkpoints: the stateful parts, and what a checkpoint must come from to resume this run
@@ -122,30 +127,36 @@ def main(argv: list[str] | None = None) -> Path:
 
     bar = tqdm.tqdm(total=cfg.total_frames, initial=frames, unit="frames", disable=not cfg.progress)
     t_start, sps_frames = time.perf_counter(), 0
-    try:  # the collector (its worker processes, Ray) shuts down on an exception too
-        for batch in collector:
-            t_batch = time.perf_counter()
-            batch = batch.to(cfg.device)
-            logs: dict[str, float] = metrics(batch)
-            if iteration == 0 and warmup:
-                logs["time/warmup_frames"] = float(warmup)
-            if cfg.policy == "ppo":  # policy=random, the benchmark's floor, trains nothing
-                logs.update(learn(batch))
-            frames, iteration, sps_frames = frames + batch.numel(), iteration + 1, sps_frames + batch.numel()
-            now = time.perf_counter()
-            logs.update({"time/sps": sps_frames / (now - t_start), "time/update_s": now - t_batch})
-            if eval_env is not None and iteration % cfg.eval_every == 0:
-                logs.update(evaluate_policy(actor, eval_env, max_steps=cfg.eval_max_steps))
-            for k, v in logs.items():
-                logger.log_scalar(k, v, step=frames)
-            bar.update(batch.numel())
-            bar.set_postfix(ret=logs.get("train/episode_return", float("nan")), sps=int(logs["time/sps"]))
-            if iteration % cfg.checkpoint_every == 0:
-                ckpt.save(frames=frames, iteration=iteration)
-        ckpt.save(frames=frames, iteration=iteration)
-    finally:
-        collector.shutdown()
-        bar.close()
+    # SIGINT / SIGTERM: checkpoint at the next batch boundary and exit 0; the collector (its worker processes,
+    # Ray) shuts down on an exception too
+    with StopSignals() as stop:
+        try:
+            for batch in collector:
+                t_batch = time.perf_counter()
+                batch = batch.to(cfg.device)
+                logs: dict[str, float] = metrics(batch)
+                if iteration == 0 and warmup:
+                    logs["time/warmup_frames"] = float(warmup)
+                if cfg.policy == "ppo":  # policy=random, the benchmark's floor, trains nothing
+                    logs.update(learn(batch))
+                frames, iteration, sps_frames = frames + batch.numel(), iteration + 1, sps_frames + batch.numel()
+                now = time.perf_counter()
+                logs.update({"time/sps": sps_frames / (now - t_start), "time/update_s": now - t_batch})
+                if eval_env is not None and iteration % cfg.eval_every == 0:
+                    logs.update(evaluate_policy(actor, eval_env, max_steps=cfg.eval_max_steps))
+                for k, v in logs.items():
+                    logger.log_scalar(k, v, step=frames)
+                bar.update(batch.numel())
+                bar.set_postfix(ret=logs.get("train/episode_return", float("nan")), sps=int(logs["time/sps"]))
+                if iteration % cfg.checkpoint_every == 0:
+                    ckpt.save(frames=frames, iteration=iteration)
+                if stop.requested:
+                    print(f"{stop.requested}: stopped at {frames:,} frames; resume={ckpt.path}", file=sys.stderr)
+                    break
+            ckpt.save(frames=frames, iteration=iteration)
+        finally:
+            collector.shutdown()
+            bar.close()
     plot_run_pictures(out, cfg.env, metrics, estimator=novelty.estimator if novelty else None,
                       layout_seed=cfg.layout_seed, title=f"{cfg.env}, {cfg.novelty}, {frames:,} frames")
     return out

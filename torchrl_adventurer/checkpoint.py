@@ -2,15 +2,23 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import random
+import signal
+import threading
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-__all__ = ["Checkpointer", "load_checkpoint", "rng_state", "save_checkpoint", "set_rng_state", "truncate_csv_logs"]
+__all__ = ["CheckpointError", "Checkpointer", "StopSignals", "load_checkpoint", "rng_state", "save_checkpoint", "set_rng_state",
+           "truncate_csv_logs"]
+
+
+class CheckpointError(OSError):
+    """A checkpoint could not be written; the previous one, if any, is intact."""
 
 
 def rng_state() -> dict:
@@ -34,13 +42,19 @@ def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:
     """Write to a temporary file in the same folder, fsync, then rename over ``path``:
     a kill mid-write leaves the previous checkpoint intact."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        why = "the disk is full" if e.errno == errno.ENOSPC else "the folder is not writable" if e.errno in (errno.EACCES, errno.EROFS, errno.EPERM) else str(e)
+        kept = f"the previous checkpoint there is kept" if path.is_file() else "there is no previous checkpoint"
+        raise CheckpointError(e.errno, f"cannot write the checkpoint {path}: {why} ({e.strerror or e}); {kept}") from e
     return path
 
 
@@ -106,6 +120,41 @@ class Checkpointer:
             part.load_state_dict(ckpt["parts"][name])
         set_rng_state(ckpt["rng"])
         return dict(ckpt["counters"])
+
+
+class StopSignals:
+    """Turn SIGINT and SIGTERM into a request to stop at the next batch
+    boundary (:attr:`requested`), so that a run writes its checkpoint and
+    exits cleanly instead of losing up to ``checkpoint_every`` iterations. A
+    second SIGINT (Ctrl-C twice) raises ``KeyboardInterrupt`` at once. The
+    previous handlers come back on exit. Outside the main thread, where
+    Python cannot take signals, it does nothing.
+
+    >>> with StopSignals() as stop:
+    ...     os.kill(os.getpid(), signal.SIGTERM)
+    ...     stop.requested
+    'SIGTERM'
+    """
+
+    def __init__(self):
+        self.requested: str | None = None
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum, frame) -> None:
+        if signum == signal.SIGINT and self.requested == "SIGINT":
+            raise KeyboardInterrupt  # the second Ctrl-C
+        self.requested = signal.Signals(signum).name
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
 
 
 def _plain(value):
