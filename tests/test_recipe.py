@@ -226,3 +226,28 @@ def test_a_diverging_estimator_does_not_end_the_run(tmp_path, monkeypatch):
     with pytest.raises(NonFiniteUpdate, match="2 estimator updates in a row were rolled back"):
         recipe.main([*TINY, f"output_dir={tmp_path / 'stop'}", SMALL_NETS, "env=multiroom", "novelty_lr=1e10", "novelty_max_failures=2",
                      "total_frames=192"])
+
+
+def test_recipe_logs_to_tensorboard(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = _run(tmp_path, "env=multiroom", "novelty=rnd", "total_frames=128", "logger=tensorboard")
+    events = EventAccumulator(str(next(out.rglob("events.out.tfevents.*")).parent))
+    events.Reload()
+    assert [e.step for e in events.Scalars("novelty/mean")] == [64, 128]
+    assert "train/cells_visited" in events.Tags()["scalars"]
+
+
+def test_recipe_logs_to_wandb_offline(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "recipes/ppo_adventurer.py", *TINY, SMALL_NETS, "env=multiroom", "novelty=rnd", "total_frames=128",
+                          "logger=wandb", f"output_dir={tmp_path}"], cwd=ROOT, capture_output=True, text=True,
+                         env={**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"})
+    assert run.returncode == 0, run.stderr[-3000:]
+    records = list(tmp_path.glob("wandb/offline-run-*/run-*.wandb"))
+    assert len(records) == 1
+    data = records[0].read_bytes()
+    assert b"novelty/mean" in data and b"train/cells_visited" in data  # the scalars went into the offline run
