@@ -24,7 +24,10 @@ from .envs.memory import NoveltyMemory, ResetToNovelState
 from .envs.snapshot import set_ray_weight_sync_timeout
 from .novelty import make_estimator
 
-__all__ = ["ESTIMATOR_MODEL_ID", "NoveltyCollector", "POLICY_AND_ESTIMATOR_MODEL_ID", "SyncedBatches", "evaluate_policy", "make_collector", "make_novelty", "make_worker_env", "warm_up_normalizer"]
+__all__ = [
+    "ESTIMATOR_MODEL_ID", "NoveltyCollector", "POLICY_AND_ESTIMATOR_MODEL_ID", "SyncedBatches", "evaluate_policy", "make_collector",
+    "make_novelty", "make_worker_env", "warm_up_normalizer",
+]
 
 
 def make_novelty(name: str, observation_spec, task: TaskSpec, **estimator_kwargs) -> NoveltyTransform | None:
