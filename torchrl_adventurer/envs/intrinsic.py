@@ -92,7 +92,9 @@ class NoveltyTransform(Transform):
                 f"NoveltyTransform is scoring in process {pid} with a private copy of the estimator ({reason}), so its "
                 "novelty would go stale as the trainer updates the original. Score in the process that trains the "
                 "estimator (put NoveltyTransform on the batched env, outside its workers, or score the collected batch "
-                "with transform(batch)), or call estimator.share_memory() and start the workers with fork"
+                "with transform(batch)); or collect with torchrl_adventurer.collection.make_collector, whose weight-sync "
+                "schemes send the estimator to its workers after each update (estimator.sync_copies_by_scheme()); or call "
+                "estimator.share_memory() and start the workers with fork"
             )
         self._checked_pid = pid
 
