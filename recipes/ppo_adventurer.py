@@ -22,7 +22,7 @@ from torchrl.record.loggers import get_logger
 
 from torchrl_adventurer.checkpoint import CheckpointError, Checkpointer, StopSignals, truncate_csv_logs
 from torchrl_adventurer.collection import (evaluate_policy, make_collector, make_novelty, make_worker_env,
-                                           warm_up_normalizer)
+                                           resettable_memory, warm_up_normalizer)
 from torchrl_adventurer.config import parse_cli, parse_overrides
 from torchrl_adventurer.envs import IntrinsicReturnNorm, IntrinsicRewardNorm, replace_nonfinite_novelty
 from torchrl_adventurer.envs.factory import make_env, make_single_env, task_spec
@@ -98,6 +98,8 @@ def main(argv: list[str] | None = None) -> Path:
                                total_frames=cfg.total_frames - frames, num_workers=workers, novelty=in_env,
                                device=cfg.device, start_method=cfg.mp_start_method, ray_collectors=ray_collectors,
                                workers_per_collector=cfg.num_workers_per_collector, ray_address=cfg.ray_address)
+    if (novel_states := resettable_memory(collector)) is not None:  # both epochs of them go into the checkpoint
+        ckpt.add_part("memory", novel_states, resume=cfg.resume)
     eval_env = make_single_env(cfg.env, seed=cfg.seed + 10_000, **env_kwargs) if cfg.eval_every else None
     logger = get_logger(cfg.logger, logger_name=str(out), experiment_name="csv" if cfg.logger == "csv" else out.name)
 

@@ -110,3 +110,23 @@ def test_a_second_ctrl_c_interrupts_at_once_and_handlers_come_back():
             assert stop.requested == "SIGINT"  # the first asks for a stop at the next batch boundary
             os.kill(os.getpid(), signal.SIGINT)  # the second does not wait
     assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_the_resettable_memory_is_checkpointed_and_resumed(tmp_path):
+    """Both epochs of the memory go into the checkpoint (loading with
+    weights_only=True), and a resumed run's first episodes start from it."""
+    from torchrl_adventurer import load_recipe
+
+    recipe = load_recipe()
+    args = [*ARGS, "env=fetch_pick_and_place", "resettable=true", "memory_size=4", "max_episode_steps=10", "rollout_steps=16",
+            f"output_dir={tmp_path}"]
+    recipe.main([*args, "total_frames=64"])
+    memory = load_checkpoint(tmp_path / "checkpoint.pt")["parts"]["memory"]
+    assert len(memory["previous"]) == 4 and memory["epochs"] == 2
+    assert all(isinstance(st, torch.Tensor) and st.dtype == torch.uint8 for _, st in memory["previous"])
+    recipe.main([*args, "total_frames=128", f"resume={tmp_path / 'checkpoint.pt'}"])
+    rows = (tmp_path / "csv" / "scalars" / "train" / "episodes_from_memory.csv").read_text().splitlines()
+    fractions = {int(float(r.split(",")[0])): float(r.split(",")[1]) for r in rows}
+    # 10-step episodes, 16-step epochs: in a run's second batch, the episodes that began in its first epoch began from
+    # the memory only if the previous epoch's memory was there, that is, only in the resumed run
+    assert fractions[64] == 0.5 and fractions[128] == 1.0

@@ -104,6 +104,20 @@ class Checkpointer:
         state = {"parts": {n: p.state_dict() for n, p in self.parts.items()}, "counters": counters, "run": self.run, "rng": rng_state()}
         return save_checkpoint(state, self.path)
 
+    def add_part(self, name: str, part: Any, *, resume: str | os.PathLike | None = None) -> None:
+        """Add a part that exists only after :meth:`load` (the resettable
+        memory lives in the collector's envs, built after the counters are
+        read); with ``resume``, load its state from that checkpoint, which must
+        hold it."""
+        if not (hasattr(part, "state_dict") and hasattr(part, "load_state_dict")):
+            raise TypeError(f"checkpoint part {name!r} ({type(part).__name__}) has no state_dict / load_state_dict")
+        self.parts[name] = part
+        if resume is not None:
+            saved = load_checkpoint(resume)["parts"]
+            if name not in saved:
+                raise ValueError(f"checkpoint {resume} holds no {name} (it has {', '.join(saved)})")
+            part.load_state_dict(saved[name])
+
     def load(self, path: str | os.PathLike) -> dict:
         """Check that the checkpoint at ``path`` fits this run, load every part
         and the RNG states; returns the saved counters."""

@@ -26,7 +26,7 @@ from .novelty import make_estimator
 
 __all__ = [
     "ESTIMATOR_MODEL_ID", "NoveltyCollector", "POLICY_AND_ESTIMATOR_MODEL_ID", "SyncedBatches", "evaluate_policy", "make_collector",
-    "make_novelty", "make_worker_env", "warm_up_normalizer",
+    "make_novelty", "make_worker_env", "resettable_memory", "warm_up_normalizer",
 ]
 
 
@@ -219,6 +219,23 @@ class EnvModelSyncScheme(MultiProcessWeightSyncScheme):
         if getattr(self, "_sender_pid", os.getpid()) != os.getpid():
             self.__setstate__(self.__getstate__())  # what spawn's pickling does
         return super().init_on_receiver(*args, **kwargs)
+
+
+def resettable_memory(collector) -> NoveltyMemory | None:
+    """The resettable premise's memory of a one-process ``Collector``, for its
+    checkpoint; ``None`` when its envs have none, or when they live in worker
+    processes (``collector=multi`` or ``ray``, whose memories are not
+    checkpointed)."""
+    if not isinstance(collector, Collector) or not isinstance(collector.env, TransformedEnv):
+        return None
+    transforms = [collector.env.transform]
+    while transforms:
+        t = transforms.pop(0)
+        if isinstance(t, ResetToNovelState):
+            return t.memory
+        if isinstance(t, Compose):
+            transforms.extend(t)
+    return None
 
 
 def _parallel_workers(env_fn: Callable[[int], EnvBase], workers: range) -> EnvBase:

@@ -135,6 +135,26 @@ class NoveltyMemory:
         computed at :meth:`rotate`, since the envs read it every step)."""
         return self._stats
 
+    def state_dict(self) -> dict:
+        """Both epochs' states with their novelty, the epoch clock and the
+        sampling RNG, for a checkpoint: a resumed run starts its first episodes
+        from the memory it had. At most ``2 * capacity`` snapshots (see above
+        for their size); :class:`ResetToNovelState` keeps them as uint8
+        tensors, so the checkpoint loads with ``weights_only=True``."""
+        version, internal, gauss = self._rng.getstate()
+        return {"current": [[b, st] for b, st in self.current_items()], "previous": [[b, st] for b, st in self._previous],
+                "steps": self._steps, "epochs": self.epochs, "rng": list(internal), "rng_gauss": gauss}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._current, self._counter = [], itertools.count()
+        for b, st in state["current"]:
+            self.add(b, st)
+        self._previous = [(float(b), st) for b, st in state["previous"]][: self.capacity]
+        bs = [b for b, _ in self._previous]
+        self._stats = (min(bs), sum(bs) / len(bs), max(bs)) if bs else (0.0, 0.0, 0.0)
+        self._steps, self.epochs = int(state["steps"]), int(state["epochs"])
+        self._rng.setstate((3, tuple(int(x) for x in state["rng"]), state["rng_gauss"]))
+
 
 
 
