@@ -106,14 +106,22 @@ class NoveltyCollector(Collector):
 
     @property
     def estimator(self):
-        transforms = [self.env.transform] if isinstance(self.env, TransformedEnv) else []
-        while transforms:
-            t = transforms.pop(0)
-            if isinstance(t, NoveltyTransform):
-                return t.estimator
-            if isinstance(t, Compose):
-                transforms.extend(t)
-        raise AttributeError("this collector's env has no NoveltyTransform, so no estimator to sync")
+        novelty = _find_transform(self.env, NoveltyTransform)
+        if novelty is None:
+            raise AttributeError("this collector's env has no NoveltyTransform, so no estimator to sync")
+        return novelty.estimator
+
+
+def _find_transform(env, cls: type):
+    """The first transform of type ``cls`` of a ``TransformedEnv``, nested ``Compose`` included (``None``: none)."""
+    transforms = [env.transform] if isinstance(env, TransformedEnv) else []
+    while transforms:
+        t = transforms.pop(0)
+        if isinstance(t, cls):
+            return t
+        if isinstance(t, Compose):
+            transforms.extend(t)
+    return None
 
 
 def make_worker_env(worker: int, name: str, *, num_envs: int, seed: int = 0, novelty: NoveltyTransform | None = None,
@@ -226,16 +234,8 @@ def resettable_memory(collector) -> NoveltyMemory | None:
     checkpoint; ``None`` when its envs have none, or when they live in worker
     processes (``collector=multi`` or ``ray``, whose memories are not
     checkpointed)."""
-    if not isinstance(collector, Collector) or not isinstance(collector.env, TransformedEnv):
-        return None
-    transforms = [collector.env.transform]
-    while transforms:
-        t = transforms.pop(0)
-        if isinstance(t, ResetToNovelState):
-            return t.memory
-        if isinstance(t, Compose):
-            transforms.extend(t)
-    return None
+    reset = _find_transform(collector.env, ResetToNovelState) if isinstance(collector, Collector) else None
+    return None if reset is None else reset.memory
 
 
 def _parallel_workers(env_fn: Callable[[int], EnvBase], workers: range) -> EnvBase:
