@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> Path:
                                device=cfg.device, start_method=cfg.mp_start_method, ray_collectors=ray_collectors,
                                workers_per_collector=cfg.num_workers_per_collector, ray_address=cfg.ray_address)
     if (novel_states := resettable_memory(collector)) is not None:  # both epochs of them go into the checkpoint
-        ckpt.add_part("memory", novel_states, resume=cfg.resume)
+        ckpt.add_part("memory", novel_states)  # on resume, loaded from the checkpoint read above
     eval_env = make_single_env(cfg.env, seed=cfg.seed + 10_000, **env_kwargs) if cfg.eval_every else None
     logger = get_logger(cfg.logger, logger_name=str(out), experiment_name="csv" if cfg.logger == "csv" else out.name)
 

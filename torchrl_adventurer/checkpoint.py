@@ -93,29 +93,28 @@ class Checkpointer:
 
     def __init__(self, path: str | os.PathLike, parts: dict[str, Any], *, run: dict[str, Any]):
         for name, part in parts.items():
-            if not (hasattr(part, "state_dict") and hasattr(part, "load_state_dict")):
-                raise TypeError(f"checkpoint part {name!r} ({type(part).__name__}) has no state_dict / load_state_dict")
+            _check_part(name, part)
         self.path = Path(path)
         self.parts = dict(parts)
         self.run = {k: _plain(v) for k, v in run.items()}
+        self._loaded: tuple[str, dict] | None = None  # (path, parts) of the checkpoint :meth:`load` read
 
     def save(self, **counters) -> Path:
         """Write every part, ``counters`` (frames, iteration, ...), the RNG states and ``run``."""
         state = {"parts": {n: p.state_dict() for n, p in self.parts.items()}, "counters": counters, "run": self.run, "rng": rng_state()}
         return save_checkpoint(state, self.path)
 
-    def add_part(self, name: str, part: Any, *, resume: str | os.PathLike | None = None) -> None:
+    def add_part(self, name: str, part: Any) -> None:
         """Add a part that exists only after :meth:`load` (the resettable
         memory lives in the collector's envs, built after the counters are
-        read); with ``resume``, load its state from that checkpoint, which must
-        hold it."""
-        if not (hasattr(part, "state_dict") and hasattr(part, "load_state_dict")):
-            raise TypeError(f"checkpoint part {name!r} ({type(part).__name__}) has no state_dict / load_state_dict")
+        read). After a :meth:`load`, its state comes from that checkpoint,
+        which must hold it."""
+        _check_part(name, part)
         self.parts[name] = part
-        if resume is not None:
-            saved = load_checkpoint(resume)["parts"]
+        if self._loaded is not None:
+            path, saved = self._loaded
             if name not in saved:
-                raise ValueError(f"checkpoint {resume} holds no {name} (it has {', '.join(saved)})")
+                raise ValueError(f"checkpoint {path} holds no {name} (it has {', '.join(saved)})")
             part.load_state_dict(saved[name])
 
     def load(self, path: str | os.PathLike) -> dict:
@@ -133,7 +132,13 @@ class Checkpointer:
         for name, part in self.parts.items():
             part.load_state_dict(ckpt["parts"][name])
         set_rng_state(ckpt["rng"])
+        self._loaded = (str(path), ckpt["parts"])
         return dict(ckpt["counters"])
+
+
+def _check_part(name: str, part: Any) -> None:
+    if not (hasattr(part, "state_dict") and hasattr(part, "load_state_dict")):
+        raise TypeError(f"checkpoint part {name!r} ({type(part).__name__}) has no state_dict / load_state_dict")
 
 
 class StopSignals:
