@@ -69,7 +69,7 @@ def exported_metrics(env: str) -> tuple[str, ...]:
     """What :func:`export_run` keeps of a run: what ``aggregate`` and its curves read."""
     from torchrl_adventurer.metrics import DIAGNOSTICS
 
-    return (*final_metrics(env), *DIAGNOSTICS, "time/sps", "novelty/intrinsic_reward_mean")
+    return (*final_metrics(env), *DIAGNOSTICS, "time/sps")
 
 
 def export_run(run: Path, dest: Path, env: str) -> Path:

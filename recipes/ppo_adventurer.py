@@ -26,7 +26,7 @@ from torchrl_adventurer.collection import (evaluate_policy, make_collector, make
 from torchrl_adventurer.config import parse_cli, parse_overrides
 from torchrl_adventurer.envs import IntrinsicReturnNorm, IntrinsicRewardNorm, replace_nonfinite_novelty
 from torchrl_adventurer.envs.factory import make_env, make_single_env, task_spec
-from torchrl_adventurer.metrics import ExplorationMetrics, Familiarity, advantage_logs, intrinsic_logs
+from torchrl_adventurer.metrics import ExplorationMetrics, Familiarity, advantage_logs, intrinsic_logs, ProgressPostfix
 from torchrl_adventurer.models import make_models
 from torchrl_adventurer.novelty import NoveltyTrainer
 from torchrl_adventurer.objectives import DualGAE, ppo_update
@@ -128,6 +128,7 @@ def main(argv: list[str] | None = None) -> Path:
         return logs
 
     bar = tqdm.tqdm(total=cfg.total_frames, initial=frames, unit="frames", disable=not cfg.progress)
+    postfix = ProgressPostfix()
     t_start, sps_frames = time.perf_counter(), 0
     # SIGINT / SIGTERM: checkpoint at the next batch boundary and exit 0; the collector (its worker processes,
     # Ray) shuts down on an exception too
@@ -149,7 +150,7 @@ def main(argv: list[str] | None = None) -> Path:
                 for k, v in logs.items():
                     logger.log_scalar(k, v, step=frames)
                 bar.update(batch.numel())
-                bar.set_postfix(ret=logs.get("train/episode_return", float("nan")), sps=int(logs["time/sps"]))
+                bar.set_postfix(postfix(logs), refresh=False)
                 if iteration % cfg.checkpoint_every == 0:
                     ckpt.save(frames=frames, iteration=iteration)
                 if stop.requested:

@@ -5,7 +5,19 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
+
+LABELS = {  # what the curves call each arm (env / estimator / resettable, or the random policy)
+    "random": "multiroom / random policy",
+    "ppo": "multiroom / ppo",
+    "ppo_rnd": "multiroom / ppo + rnd",
+    "adventurer": "multiroom / ppo + bigan",
+    "adventurer_reset": "multiroom / ppo + bigan / resettable",
+}
+AVERAGED = ("train/success_rate", "train/episode_return")  # over a run's last 10 rows; counts are read at the last row
 
 
 def _exploration():
@@ -15,7 +27,15 @@ def _exploration():
     return mod
 
 
-def test_every_arm_runs_on_minigrid_and_aggregates(tmp_path, capsys):
+def _rows(run: Path, metric: str) -> list[tuple[float, float]]:
+    """The CSV a run logged for ``metric``, parsed here (not with ``read_scalar``)."""
+    f = run / "csv" / "scalars" / f"{metric}.csv"
+    if not f.is_file():
+        return []
+    return [(float(a), float(b)) for a, b in (line.split(",") for line in f.read_text().splitlines() if line.strip())]
+
+
+def test_every_arm_runs_on_minigrid_and_aggregates(tmp_path, capsys, monkeypatch):
     mod = _exploration()
     status = mod.main(["run", "--quick", "--env", "multiroom", "--seeds", "0", "--root", str(tmp_path)])
     assert status == {f"{m}/seed0": "ran" for m in mod.METHODS}
@@ -25,15 +45,65 @@ def test_every_arm_runs_on_minigrid_and_aggregates(tmp_path, capsys):
     assert cfg["novelty"] == "bigan" and cfg["resettable"] and cfg["intrinsic_norm"] == "rnd"
     assert json.loads((mod.run_dir(tmp_path, "multiroom", "random", 0) / "config.json").read_text())["policy"] == "random"
 
+    import matplotlib.figure
+
+    saved, savefig = [], matplotlib.figure.Figure.savefig
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda self, fname, *a, **k: (saved.append((self, Path(fname))), savefig(self, fname, *a, **k))[1])
+
     out = tmp_path / "multiroom.json"
     capsys.readouterr()
     res = mod.main(["aggregate", "--env", "multiroom", "--root", str(tmp_path), "--out", str(out)])
     assert set(res) == set(mod.METHODS)
+    metrics = mod.final_metrics("multiroom")
+    assert metrics[:3] == ("train/success_rate", "train/cells_visited", "train/rooms_visited")
     for method, r in res.items():
-        assert r["seeds"] == 1 and r["frames"] >= 2048, method
-        for metric in ("train/success_rate", "train/cells_visited", "train/rooms_visited"):
-            assert len(r[metric]["per_seed"]) == 1 and r[metric]["ci_low"] <= r[metric]["iqm"] <= r[metric]["ci_high"], (method, metric)
-        assert r["train/cells_visited"]["iqm"] >= 1, method
+        run = mod.run_dir(tmp_path, "multiroom", method, 0)
+        sps = _rows(run, "time/sps")
+        assert r["seeds"] == 1 and r["frames"] == sps[-1][0] >= 2048, method
+        for metric in metrics:
+            rows = _rows(run, metric)
+            if not rows:  # e.g. no episode ended: no return logged, none aggregated
+                assert metric not in r and metric != "train/cells_visited", (method, metric)
+                continue
+            tail = rows[-10:] if metric in AVERAGED else rows[-1:]
+            expected = sum(v for _, v in tail) / len(tail)
+            got = r[metric]
+            # one seed: the IQM is that run's final value and the interval is that point
+            assert got["per_seed"] == [pytest.approx(expected)], (method, metric)
+            assert got["iqm"] == pytest.approx(expected) and got["ci_low"] == pytest.approx(expected) == got["ci_high"], (method, metric)
+        rows = _rows(run, "train/success_rate")
+        assert len(rows) > 1 and rows[-1][0] == sps[-1][0], method
+        assert res[method]["train/cells_visited"]["iqm"] >= 1, method
     table = capsys.readouterr().out
     assert "train/success_rate" in table and "| adventurer_reset | 1 |" in table
-    assert json.loads(out.read_text()) == res and out.with_suffix(".png").stat().st_size > 10_000
+    cells = res["ppo"]["train/cells_visited"]
+    assert f"| ppo | 1 | {res['ppo']['train/success_rate']['iqm']:.2f} [" in table and f"{cells['iqm']:.2f} [{cells['ci_low']:.2f}, {cells['ci_high']:.2f}]" in table
+    assert json.loads(out.read_text()) == res
+
+    # the curves: one panel per metric, one line per arm that logged it, the run's CSV interpolated
+    png = out.with_suffix(".png")
+    assert png.is_file() and [p for _, p in saved] == [png]
+    from torchrl_adventurer.metrics import DIAGNOSTICS
+
+    axes = [ax for ax in saved[0][0].axes if ax.get_visible()]
+    assert [ax.get_title() for ax in axes] == [*metrics, *DIAGNOSTICS]
+    drawn = 0
+    for ax in axes:
+        metric = ax.get_title()
+        logged = {m: _rows(mod.run_dir(tmp_path, "multiroom", m, 0), metric) for m in mod.METHODS}
+        lines = {line.get_label(): line for line in ax.get_lines()}
+        assert sorted(lines) == sorted(f"{LABELS[m]} (n=1)" for m, rows in logged.items() if rows), metric
+        if lines:
+            assert sorted(t.get_text() for t in ax.get_legend().get_texts()) == sorted(lines), metric
+        for m, rows in logged.items():
+            if not rows:
+                continue
+            x, y = (np.asarray(d, float) for d in (lines[f"{LABELS[m]} (n=1)"].get_xdata(), lines[f"{LABELS[m]} (n=1)"].get_ydata()))
+            f, v = np.array(rows).T
+            assert x[0] == f[0] and x[-1] == f[-1] and len(x) == (50 if f[-1] > f[0] else 1), (m, metric)
+            np.testing.assert_allclose(y, np.interp(x, f, v), err_msg=f"{m} {metric}")
+            assert y[0] == pytest.approx(v[0]) and y[-1] == pytest.approx(v[-1]), (m, metric)
+            if metric == "train/cells_visited":  # the curve ends at the aggregate's value
+                assert y[-1] == pytest.approx(res[m][metric]["iqm"]), m
+            drawn += 1
+    assert drawn >= 3 * len(mod.METHODS)

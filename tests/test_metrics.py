@@ -1,6 +1,7 @@
 """Issue 12: exploration metrics that count places and events, checked by hand."""
 
 import json
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +40,7 @@ def test_key_pickup_door_and_binned_cells_on_a_scripted_route():
     by_hand = {(r, x // CELL_BIN, y // CELL_BIN) for r, x, y, _ in ram}
     assert out["train/binned_cells"] == len(by_hand) and out["train/cells_visited"] == len({tuple(c[:3]) for c in ram})
     assert out["train/binned_cells"] < out["train/cells_visited"] and out["train/rooms_visited"] == 1.0
+    assert metrics.binned == Counter((r, x // CELL_BIN, y // CELL_BIN) for r, x, y, _ in ram)  # steps per cell, both batches
     state = metrics.state_dict()
     again = ExplorationMetrics()
     again.load_state_dict(state)

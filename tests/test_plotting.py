@@ -4,6 +4,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -13,11 +14,15 @@ from torchrl_adventurer.plotting import _label, plot_runs, read_scalar
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _csv(run: Path, metric: str, frames, values) -> None:
+    f = run / "csv" / "scalars" / f"{metric}.csv"
+    f.parent.mkdir(parents=True, exist_ok=True)
+    f.write_text("".join(f"{n},{v}\n" for n, v in zip(frames, values)))
+
+
 def _fake_run(path: Path, frames: list[int], cells: list[float], **config) -> Path:
     for metric, values in {"time/sps": [300.0] * len(frames), "train/binned_cells": cells, "train/rooms_visited": [1.0] * len(frames)}.items():
-        f = path / "csv" / "scalars" / f"{metric}.csv"
-        f.parent.mkdir(parents=True, exist_ok=True)
-        f.write_text("".join(f"{n},{v}\n" for n, v in zip(frames, values)))
+        _csv(path, metric, frames, values)
     (path / "config.json").write_text(json.dumps({"env": "montezuma", **config}))
     return path
 
@@ -29,6 +34,38 @@ def _exploration():
     return mod
 
 
+@pytest.fixture
+def saved_figures(monkeypatch):
+    """The figures ``savefig`` was called on (they keep their axes after ``plt.close``)."""
+    import matplotlib.figure
+
+    saved = []
+    original = matplotlib.figure.Figure.savefig
+
+    def record(self, fname, *args, **kwargs):
+        saved.append((self, Path(fname)))
+        return original(self, fname, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", record)
+    return saved
+
+
+def _panels(fig) -> dict:
+    """title -> {legend label: (x, y)} of the figure's visible axes."""
+    out = {}
+    for ax in fig.axes:
+        if not ax.get_visible():
+            continue
+        lines = {line.get_label(): (np.asarray(line.get_xdata(), float), np.asarray(line.get_ydata(), float)) for line in ax.get_lines()}
+        legend = ax.get_legend()
+        if lines:
+            assert sorted(t.get_text() for t in legend.get_texts()) == sorted(lines)
+        else:
+            assert legend is None
+        out[ax.get_title()] = lines
+    return out
+
+
 def test_read_scalar_stops_at_max_frames(tmp_path):
     run = _fake_run(tmp_path, [1024, 2048, 3072], [10.0, 20.0, 30.0])
     assert read_scalar(run, "train/binned_cells").tolist() == [[1024, 10], [2048, 20], [3072, 30]]
@@ -36,12 +73,54 @@ def test_read_scalar_stops_at_max_frames(tmp_path):
     assert read_scalar(run, "never/logged").shape == (0, 2)
 
 
-def test_resettable_runs_get_their_own_curve(tmp_path):
-    a = _fake_run(tmp_path / "a", [1, 2], [1.0, 2.0], novelty="bigan", resettable=False)
-    b = _fake_run(tmp_path / "b", [1, 2], [1.0, 2.0], novelty="bigan", resettable=True)
+def test_resettable_runs_get_their_own_curve(tmp_path, saved_figures):
+    frames = [1024, 2048, 3072, 4096]
+    a = _fake_run(tmp_path / "a", frames, [1.0, 4.0, 9.0, 16.0], novelty="bigan", resettable=False)
+    b = _fake_run(tmp_path / "b", frames, [2.0, 3.0, 7.0, 5.0], novelty="bigan", resettable=True)
     assert _label(a) == "montezuma / ppo + bigan" and _label(b) == "montezuma / ppo + bigan / resettable"
-    png = plot_runs([a, b], tmp_path / "c.png", metrics=("train/binned_cells",), max_frames=1)
-    assert png.stat().st_size > 5_000
+    png = plot_runs([a, b], tmp_path / "c.png", metrics=("train/binned_cells", "train/rooms_visited"), points=4)
+    assert png.is_file() and [p for _, p in saved_figures] == [png]
+    panels = _panels(saved_figures[0][0])
+    assert list(panels) == ["train/binned_cells", "train/rooms_visited"]
+    cells = panels["train/binned_cells"]
+    assert sorted(cells) == ["montezuma / ppo + bigan (n=1)", "montezuma / ppo + bigan / resettable (n=1)"]
+    # 4 grid points over [1024, 4096]: the logged frames, so the curves are the CSV values
+    for label, values in (("montezuma / ppo + bigan (n=1)", [1, 4, 9, 16]), ("montezuma / ppo + bigan / resettable (n=1)", [2, 3, 7, 5])):
+        x, y = cells[label]
+        assert x.tolist() == frames and y.tolist() == values, label
+    assert all(y.tolist() == [1.0] * 4 for _, y in panels["train/rooms_visited"].values())
+
+    # up to a budget: only the rows logged by then, on a grid between them (linear interpolation)
+    plot_runs([a, b], tmp_path / "d.png", metrics=("train/binned_cells",), max_frames=3072, points=5)
+    x, y = _panels(saved_figures[1][0])["train/binned_cells"]["montezuma / ppo + bigan (n=1)"]
+    assert x.tolist() == [1024, 1536, 2048, 2560, 3072] and y.tolist() == [1.0, 2.5, 4.0, 6.5, 9.0]
+
+
+def test_seeds_of_an_arm_share_one_curve_their_mean(tmp_path, saved_figures):
+    frames = [1000, 2000, 3000]
+    seeds = [[0.0, 2.0, 4.0], [2.0, 6.0, 4.0], [4.0, 4.0, 10.0]]
+    runs = [_fake_run(tmp_path / f"ppo{i}", frames, v, novelty="none") for i, v in enumerate(seeds)]
+    runs.append(_fake_run(tmp_path / "rnd", frames, [5.0, 5.0, 5.0], novelty="rnd"))
+    _csv(runs[-1], "novelty/mean", frames, [0.5, 0.25, 0.125])  # only the arm with an estimator logs novelty
+    metrics = ("train/binned_cells", "train/rooms_visited", "train/key_pickups", "novelty/mean")
+    plot_runs(runs, tmp_path / "c.png", metrics=metrics, points=3, columns=3)
+    fig = saved_figures[0][0]
+    assert len(fig.axes) == 6 and sum(ax.get_visible() for ax in fig.axes) == 4  # 2 rows of 3, the last 2 hidden
+    panels = _panels(fig)
+    assert list(panels) == list(metrics)
+    assert panels["train/key_pickups"] == {}  # never logged: no curve, no legend
+    x, y = panels["train/binned_cells"]["montezuma / ppo (n=3)"]
+    assert x.tolist() == frames and y.tolist() == pytest.approx([2.0, 4.0, 6.0])
+    assert panels["train/binned_cells"]["montezuma / ppo + rnd (n=1)"][1].tolist() == [5.0] * 3
+    assert list(panels["novelty/mean"]) == ["montezuma / ppo + rnd (n=1)"] and panels["novelty/mean"]["montezuma / ppo + rnd (n=1)"][1].tolist() == [0.5, 0.25, 0.125]
+    # the band is mean -+ std over the seeds (population std)
+    ax = fig.axes[0]
+    band = ax.collections[0].get_paths()[0].vertices[:, 1]
+    std = np.std(np.array(seeds), axis=0)
+    assert band.min() == pytest.approx((np.array([2.0, 4.0, 6.0]) - std).min()) and band.max() == pytest.approx((np.array([2.0, 4.0, 6.0]) + std).max())
+    # one colour per arm in every panel, also where another arm has no curve
+    colours = [(line.get_label().split(" (n=")[0], line.get_color()) for a in fig.axes for line in a.get_lines()]
+    assert len(colours) == 2 * 2 + 1 and len(set(colours)) == 2 and len(dict(colours)) == 2
 
 
 def test_aggregate_at_a_budget_leaves_out_runs_short_of_it(tmp_path):
@@ -62,6 +141,44 @@ def test_aggregate_at_a_budget_leaves_out_runs_short_of_it(tmp_path):
     at = mod.aggregate(tmp_path, "montezuma", at=3072)
     assert at["adventurer"] == {"seeds": 0, "frames": 3072, "incomplete": ["seed0"]}
     assert at["ppo"]["train/binned_cells"]["iqm"] == pytest.approx(6144.0)
+
+
+def test_aggregate_is_the_iqm_of_each_run_s_final_value(tmp_path):
+    # skewed seeds, so the IQM is neither the mean nor the median; episode
+    # returns are averaged over a run's last 10 rows, cumulative counts are
+    # read at the last row
+    mod = _exploration()
+    frames = [1024 * i for i in range(1, 13)]  # 12 rows
+    cells_final = [0.0, 1.0, 2.0, 6.0, 100.0]
+    returns = {}
+    for seed, c in enumerate(cells_final):
+        run = _fake_run(mod.run_dir(tmp_path, "montezuma", "ppo", seed), frames, [c * i / 12 for i in range(1, 13)], novelty="none")
+        ret = [50.0, 50.0] + [float(seed * 10 + i) for i in range(10)]  # 2 early rows left out, then seed*10 + 0..9
+        ret[-1] += 100.0 * (seed == 4)  # a skewed last row for one seed
+        _csv(run, "train/episode_return", frames, ret)
+        returns[seed] = ret
+    res = mod.aggregate(tmp_path, "montezuma")["ppo"]
+
+    cells = res["train/binned_cells"]
+    assert cells["per_seed"] == cells_final
+    # IQM by hand: 5 sorted values, drop floor(5 / 4) = 1 at each end, average the middle 3
+    assert cells["iqm"] == pytest.approx((1.0 + 2.0 + 6.0) / 3)
+    assert cells["iqm"] != pytest.approx(sum(cells_final) / 5) and cells["iqm"] != pytest.approx(2.0)  # mean 21.8, median 2
+    assert cells["ci_low"] <= cells["iqm"] <= cells["ci_high"] and cells["ci_low"] < cells["ci_high"]
+    assert 0.0 <= cells["ci_low"] and cells["ci_high"] <= 100.0
+
+    ep = res["train/episode_return"]
+    last10 = [sum(returns[s][-10:]) / 10 for s in range(5)]  # 4.5, 14.5, 24.5, 34.5, 44.5 + 10
+    assert last10 == [4.5, 14.5, 24.5, 34.5, 54.5]
+    assert ep["per_seed"] == pytest.approx(last10)
+    assert [returns[s][-1] for s in range(5)] != pytest.approx(last10)  # not the last row alone ...
+    assert [sum(r) / 12 for r in returns.values()] != pytest.approx(last10)  # ... nor every row
+    assert ep["iqm"] == pytest.approx((14.5 + 24.5 + 34.5) / 3) and ep["ci_low"] <= ep["iqm"] <= ep["ci_high"]
+
+    # at a budget: the last 10 rows logged by then (rows 1..10 at 10240 frames)
+    at = mod.aggregate(tmp_path, "montezuma", at=10240)["ppo"]
+    assert at["train/episode_return"]["per_seed"] == pytest.approx([sum(returns[s][:10]) / 10 for s in range(5)])
+    assert at["train/binned_cells"]["per_seed"] == pytest.approx([c * 10 / 12 for c in cells_final])
 
 
 def test_aggregate_refuses_a_budget_that_is_not_positive(capsys):

@@ -79,8 +79,13 @@ def _log_prob(actor, batch):
 
 
 @pytest.mark.parametrize("start_method", ["spawn", "fork"])
-def test_multi_collector_workers_use_the_trainers_estimator_and_policy(start_method):
+def test_multi_collector_workers_use_the_trainers_estimator_and_policy(start_method, monkeypatch):
     """The estimator reaches the workers through TorchRL's weight-sync scheme, under either start method."""
+    from torchrl_adventurer import collection
+
+    schemes = []
+    monkeypatch.setattr(collection, "MultiSyncCollector", functools.partial(
+        lambda cls, *a, **k: schemes.append(k["weight_sync_schemes"]) or cls(*a, **k), collection.MultiSyncCollector))
     cfg = parse_overrides([*TINY, "env=montezuma", "collector=multi", "num_workers=2", "total_frames=192", SMALL_NETS])
     env = make_env(cfg.env)
     actor = make_models(env.observation_spec, env.action_spec, image_key="pixels").actor
@@ -89,6 +94,9 @@ def test_multi_collector_workers_use_the_trainers_estimator_and_policy(start_met
     env_fn = functools.partial(make_worker_env, name=cfg.env, num_envs=1, novelty=novelty)
     collector = make_collector(env_fn, actor, frames_per_batch=cfg.frames_per_batch, total_frames=cfg.total_frames, num_workers=2,
                                novelty=novelty, start_method=start_method)
+    (schemes,) = schemes  # both wait longer than TorchRL's 10 s for a loaded machine's workers
+    assert set(schemes) == {"policy", ESTIMATOR_MODEL_ID}
+    assert {t.timeout for s in schemes.values() for t in s.sender_transports.values()} == {collection.MP_WEIGHT_SYNC_TIMEOUT_S}
     try:
         for i, batch in enumerate(collector):
             assert batch.shape == (2, 32)  # one env per worker, still laid out [num_envs, T]

@@ -5,6 +5,8 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+import pytest
 import torch
 
 from torchrl_adventurer.validation import histogram_kl, synthetic_images
@@ -17,6 +19,33 @@ def _script(name):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+@pytest.fixture
+def saved_figures(monkeypatch):
+    """The figures ``savefig`` was called on (they keep their axes after ``plt.close``)."""
+    import matplotlib.figure
+
+    saved, original = [], matplotlib.figure.Figure.savefig
+
+    def record(self, fname, *args, **kwargs):
+        saved.append((self, Path(fname)))
+        return original(self, fname, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", record)
+    return saved
+
+
+def _kl_by_hand(p_scores, q_scores, lo, hi, bins=50, smoothing=1e-3):
+    """The protocol's KL from its definition: min-max scale with the setting's
+    range, 50 equal bins on [0, 1], + 1e-3 per bin, renormalised, nats."""
+    def hist(v):
+        x = np.clip((np.asarray(v, np.float64) - lo) / (hi - lo), 0.0, 1.0)
+        h = np.bincount(np.minimum(np.floor(x * bins).astype(int), bins - 1), minlength=bins) / len(x) + smoothing
+        return h / h.sum()
+
+    p, q = hist(p_scores), hist(q_scores)
+    return float(np.sum(p * np.log(p / q)))
 
 
 def test_histogram_kl_matches_a_hand_computation():
@@ -37,23 +66,56 @@ def test_synthetic_dataset_is_deterministic_and_balanced():
     assert torch.bincount(y).tolist() == [5] * 10
 
 
-def test_novelty_montezuma_quick(tmp_path):
-    res = _script("novelty_montezuma").main(["--quick", "--out", str(tmp_path)])
+def test_novelty_montezuma_quick(tmp_path, monkeypatch, saved_figures):
+    script = _script("novelty_montezuma")
+    protocol, runs = script.two_room_protocol, []  # keep each estimator's scores and KL terms
+    monkeypatch.setattr(script, "two_room_protocol", lambda *a, **k: runs.append(protocol(*a, **k)) or runs[-1])
+    res = script.main(["--quick", "--out", str(tmp_path)])
     saved = json.loads((tmp_path / "results.json").read_text())
-    assert set(saved["estimators"]) == set(res["estimators"]) and len(saved["estimators"]) == 8
-    for e in saved["estimators"].values():
-        assert math.isfinite(e["setting1"]["mean"]) and math.isfinite(e["setting2"]["mean"])
-        assert e["setting2"]["mean"] >= 0  # a sum of KLs
+    assert saved["estimators"] == res["estimators"] and list(res["estimators"]) == list(script.ESTIMATORS) and len(runs) == 8
+    for (label, e), run in zip(res["estimators"].items(), runs):
+        s1, s2 = run["setting1"], run["setting2"]
+        # each metric, recomputed from the scores the estimators gave
+        kl1 = {t: _kl_by_hand(s1["scores"][p], s1["scores"][q], *s1["range"]) for t, p, q in (("kl_d1b_d1a", "d1b", "d1a"), ("kl_d2b_d1a", "d2b", "d1a"))}
+        kl2 = {t: _kl_by_hand(s2["scores"][p], s2["scores"][q], *s2["range"]) for t, p, q in (("kl_d1b_d1a", "d1b", "d1a"), ("kl_d2b_d2a", "d2b", "d2a"))}
+        assert e["setting1"]["per_seed"] == [pytest.approx(kl1["kl_d1b_d1a"] - kl1["kl_d2b_d1a"], abs=1e-9)], label
+        assert e["setting2"]["per_seed"] == [pytest.approx(kl2["kl_d1b_d1a"] + kl2["kl_d2b_d2a"], abs=1e-9)], label
+        assert e["setting2"]["mean"] == e["setting2"]["per_seed"][0] and e["setting2"]["std"] == 0.0  # --quick: one seed
+        # what the protocol predicts, with margins (measured at this budget with 6 estimator seeds over
+        # 2 room-frame draws, 48 runs: setting 1 <= -1.88; the setting-2 KL of room 2 at most 0.19 of
+        # its setting-1 KL; room 2's novelty gap to D1a at least 0.119 of the range smaller in setting 2):
+        # trained on room 1 only, held-out room-1 states look familiar and room-2 states do not ...
+        assert e["setting1"]["mean"] < -1.0, label
+        # ... and once room 2 is trained on too, its held-out states look like its training half ...
+        assert s2["kl_d2b_d2a"] < 0.5 * s1["kl_d2b_d1a"], label
+        # ... and less novel, next to room 1's training states, than when only room 1 was trained on
+        gap = {k: (np.mean(r["scores"]["d2b"]) - np.mean(r["scores"]["d1a"])) / (r["range"][1] - r["range"][0]) for k, r in run.items()}
+        assert gap["setting2"] < gap["setting1"] - 0.05, (label, gap)
     assert (tmp_path / "results.md").read_text().count("\n") == 10
-    assert len(list(tmp_path.glob("hist_*.png"))) == 8
+    pngs = sorted(tmp_path.glob("hist_*.png"))
+    assert len(pngs) == 8 and sorted(p for _, p in saved_figures) == pngs
+    for (fig, _), (label, e) in zip(saved_figures, res["estimators"].items()):
+        titles = [ax.get_title() for ax in fig.axes]
+        assert titles == [f"{label}: {s} (metric {e[s]['mean']:.3f})" for s in ("setting1", "setting2")]
+        assert [[t.get_text() for t in ax.get_legend().get_texts()] for ax in fig.axes] == [["D1A", "D1B", "D2B"], ["D1A", "D1B", "D2A", "D2B"]]
 
 
-def test_novelty_cifar10_quick(tmp_path):
+def test_novelty_cifar10_quick(tmp_path, saved_figures):
     res = _script("novelty_cifar10").main(["--quick", "--out", str(tmp_path)])
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["data"] == "synthetic" and set(saved["mean_novelty"]) == {"1", "2"}
     assert set(saved["mean_novelty"]["1"]) == {"0", "100"}
-    assert (tmp_path / "novelty_vs_n.png").stat().st_size > 5_000
+    # the plot: one line per label, mean novelty against n, and the reference
+    png = tmp_path / "novelty_vs_n.png"
+    assert png.is_file() and [p for _, p in saved_figures] == [png]
+    (ax,) = saved_figures[0][0].axes
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    assert sorted(lines) == ["label 0 (reference)", "label 1", "label 2"]
+    assert sorted(t.get_text() for t in ax.get_legend().get_texts()) == sorted(lines)
+    for i in ("1", "2"):
+        assert list(lines[f"label {i}"].get_xdata()) == [0, 100]
+        assert list(lines[f"label {i}"].get_ydata()) == pytest.approx([saved["mean_novelty"][i]["0"], saved["mean_novelty"][i]["100"]])
+    assert list(lines["label 0 (reference)"].get_ydata()) == pytest.approx([saved["reference"]] * 2)
     # trained on label i too, its test images get less novel
     assert all(c["100"] < c["0"] for c in res["mean_novelty"].values())
 

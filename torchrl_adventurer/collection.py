@@ -25,8 +25,8 @@ from .envs.snapshot import set_ray_weight_sync_timeout
 from .novelty import make_estimator
 
 __all__ = [
-    "ESTIMATOR_MODEL_ID", "NoveltyCollector", "POLICY_AND_ESTIMATOR_MODEL_ID", "SyncedBatches", "evaluate_policy", "make_collector",
-    "make_novelty", "make_worker_env", "resettable_memory", "warm_up_normalizer",
+    "ESTIMATOR_MODEL_ID", "MP_WEIGHT_SYNC_TIMEOUT_S", "NoveltyCollector", "POLICY_AND_ESTIMATOR_MODEL_ID", "PatientSyncScheme",
+    "SyncedBatches", "evaluate_policy", "make_collector", "make_novelty", "make_worker_env", "resettable_memory", "warm_up_normalizer",
 ]
 
 
@@ -188,7 +188,7 @@ def make_collector(env_fn: Callable[[int], EnvBase], actor, *, frames_per_batch:
                                     num_collectors=ray_collectors, workers_per_collector=workers_per_collector, address=ray_address)
     if start_method is not None:
         torch.multiprocessing.set_start_method(start_method, force=True)
-    schemes = {"policy": MultiProcessWeightSyncScheme(strategy="tensordict")}
+    schemes = {"policy": PatientSyncScheme(strategy="tensordict")}
     if estimator is not None:
         schemes[ESTIMATOR_MODEL_ID] = scheme = EnvModelSyncScheme(strategy="tensordict")
         # TorchRL's choice of start method when the program set none
@@ -203,7 +203,36 @@ def make_collector(env_fn: Callable[[int], EnvBase], actor, *, frames_per_batch:
     return SyncedBatches(collector, {"policy": actor, **({ESTIMATOR_MODEL_ID: estimator} if estimator is not None else {})})
 
 
-class EnvModelSyncScheme(MultiProcessWeightSyncScheme):
+#: how long a worker waits for weights, and the trainer for a worker's acknowledgement
+MP_WEIGHT_SYNC_TIMEOUT_S = 600.0
+
+
+class PatientSyncScheme(MultiProcessWeightSyncScheme):
+    """``MultiProcessWeightSyncScheme`` whose queues wait
+    :data:`MP_WEIGHT_SYNC_TIMEOUT_S` instead of TorchRL 0.15's fixed 10 s.
+
+    A spawned worker starts waiting for its initial weights as soon as it is
+    up, while the trainer sends them only once every worker is up: on 2
+    loaded cores (an exploration grid beside the run) the next worker's
+    imports took longer than 10 s, and the first failed with ``queue.Empty``
+    deep inside ``MultiSyncCollector``. The timeout is the transports' own
+    ``timeout``, set through the scheme's public ``sender_transports`` /
+    ``receiver_transport``."""
+
+    def init_on_sender(self, *args, **kwargs):
+        out = super().init_on_sender(*args, **kwargs)
+        for transport in self.sender_transports.values():
+            transport.timeout = MP_WEIGHT_SYNC_TIMEOUT_S
+        return out
+
+    def init_on_receiver(self, *args, **kwargs):
+        out = super().init_on_receiver(*args, **kwargs)
+        if self.receiver_transport is not None:
+            self.receiver_transport.timeout = MP_WEIGHT_SYNC_TIMEOUT_S
+        return out
+
+
+class EnvModelSyncScheme(PatientSyncScheme):
     """``MultiProcessWeightSyncScheme`` for a model inside the workers' envs
     (the estimator), initialised on the sender before the collector starts:
     ``MultiSyncCollector`` resolves model ids on itself, and has no env.

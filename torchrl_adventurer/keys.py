@@ -19,6 +19,7 @@ AGENT_CELL = "agent_cell"  #: MiniGrid: the agent's x, y and room index
 IS_SUCCESS = "is_success"  #: robotics and MiniGrid: the step reached the goal
 OBJECT_POSITION = "object_position"  #: robotics: the object's (x, y, z)
 OBJECT_DISPLACEMENT = "object_displacement"  #: robotics: furthest distance from its start this episode
+GRIPPER_POSITION = "gripper_position"  #: Fetch: the gripper's (x, y, z)
 EPISODE_REWARD = "episode_reward"  #: RewardSum of the game score
 
 # ---- the intrinsic stream

@@ -1,8 +1,9 @@
-"""Pictures of where a run went: MiniGrid visit and novelty maps on the layout.
+"""Pictures of where a run went: visit and novelty maps on MiniGrid's layout
+and on Montezuma's Revenge's rooms.
 
 A curve of "cells visited" says how much was explored; a map says where. The
-novelty panel shows what drives the agent: the estimator's score of the view
-from each cell, low where the agent has been often, high where it has not.
+novelty panel shows what drives the agent: the estimator's score of what the
+agent sees from each place, low where it has been often, high where not.
 """
 
 from __future__ import annotations
@@ -12,10 +13,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .envs.atari import MONTEZUMA_RAM_CELL, make_atari_gym
 from .envs.minigrid import make_minigrid_gym
+from .metrics import CELL_BIN, OBJECT_BIN
 from .novelty.base import NoveltyEstimator
 
-__all__ = ["minigrid_novelty_grid", "plot_minigrid_maps", "reachable_cells"]
+__all__ = ["MONTEZUMA_PYRAMID", "minigrid_novelty_grid", "montezuma_novelty_cells", "plot_fetch_coverage", "plot_minigrid_maps",
+           "plot_montezuma_maps", "reachable_cells"]
+
+#: the first level's 24 rooms, row by row from the top, centred as on the game's map (room 1 is the start)
+MONTEZUMA_PYRAMID = ((0, 1, 2), (3, 4, 5, 6, 7), (8, 9, 10, 11, 12, 13, 14), (15, 16, 17, 18, 19, 20, 21, 22, 23))
+#: the part of the 160 x 210 screen a room is drawn in (below the score, lives and inventory)
+_ROOM_ROWS = (47, 210)
+#: screen row of the player's middle = _Y_TOP - RAM y (measured with ale-py: y = 148 -> rows 162-175, y = 235 -> 75-88)
+_Y_TOP = 316
+_START_ROOM = 1
 
 
 def reachable_cells(u) -> set[tuple[int, int]]:
@@ -107,4 +119,191 @@ def plot_minigrid_maps(task: str, visits: dict[tuple[int, int], int], out_png: s
     fig.savefig(out_png, dpi=100)
     plt.close(fig)
     env.close()
+    return out_png
+
+
+def _montezuma_start(seed: int = 0):
+    """Montezuma after 30 no-ops from a reset (the player standing at the start), and that state."""
+    env = make_atari_gym("montezuma", sticky_prob=0.0, seed=seed)
+    env.reset(seed=seed)
+    for _ in range(30):
+        env.step(0)
+    return env, env.ale.cloneState()
+
+
+def _place(env, state, x: int, y: int):
+    """The observation of ``state`` with the player moved to RAM position (x, y): ALE draws the
+    player where RAM bytes 42 / 43 say, so one no-op step renders it there."""
+    env.ale.restoreState(state)
+    env.ale.setRAM(MONTEZUMA_RAM_CELL[1], x)
+    env.ale.setRAM(MONTEZUMA_RAM_CELL[2], y)
+    obs, *_ = env.step(0)
+    return obs
+
+
+@torch.no_grad()
+def montezuma_novelty_cells(estimator: NoveltyEstimator, cells, *, last_frames: int | None = 1, seed: int = 0) -> dict[tuple[int, int], float]:
+    """The estimator's novelty of the start room with the player placed at the
+    middle of each 8-pixel cell ``(x // 8, y // 8)`` in ``cells``: frames made
+    by restoring the start state and writing the player's position into RAM,
+    then scored as the recipe scores them (the ``last_frames`` newest frames).
+    Only the start room: ALE redraws a room only when the game enters it, so a
+    room written into RAM keeps the start room's objects."""
+    env, state = _montezuma_start(seed)
+    cells = sorted(cells)
+    frames = [_place(env, state, bx * CELL_BIN + CELL_BIN // 2, by * CELL_BIN + CELL_BIN // 2)["pixels"] for bx, by in cells]
+    env.close()
+    if not cells:
+        return {}
+    obs = torch.from_numpy(np.stack(frames))
+    if last_frames is not None:
+        obs = obs[:, -last_frames:]
+    return dict(zip(cells, estimator.score(obs).tolist()))
+
+
+def _cell_grid(values: dict[tuple[int, int], float]) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+    """Cell values on a grid in screen coordinates: x bins across, y bins from high (top) to low."""
+    top, bottom = (_Y_TOP - _ROOM_ROWS[0]) // CELL_BIN, (_Y_TOP - _ROOM_ROWS[1]) // CELL_BIN
+    if values:
+        top = max(top, max(by for _, by in values))
+        bottom = min(bottom, min(by for _, by in values))
+    grid = np.full((top - bottom + 1, 160 // CELL_BIN), np.nan)
+    for (bx, by), v in values.items():
+        if 0 <= bx < grid.shape[1]:
+            grid[top - by, bx] = v
+    # extent in screen pixels: bin by covers RAM y [8 by, 8 by + 8), drawn at rows _Y_TOP - y
+    extent = (0, 160, _Y_TOP - CELL_BIN * bottom, _Y_TOP - CELL_BIN * (top + 1))
+    return grid, extent
+
+
+def _draw_cells(ax, cells: dict[tuple[int, int], float], x0: float, y0: float, **style):
+    """Cell values drawn on the room tile whose top-left corner is (x0, y0) (screen pixels); returns the image."""
+    if not cells:
+        return None
+    grid, (l, r, b, t) = _cell_grid(cells)
+    return ax.imshow(grid, extent=(x0 + l, x0 + r, y0 + b - _ROOM_ROWS[0], y0 + t - _ROOM_ROWS[0]), alpha=0.85, zorder=2,
+                     interpolation="nearest", **style)
+
+
+def plot_montezuma_maps(visits: dict[tuple[int, int, int], int], out_png: str | Path, *, estimator: NoveltyEstimator | None = None,
+                        last_frames: int | None = 1, title: str = "") -> Path:
+    """Where a Montezuma run went, as in Go-Explore's archive pictures: the
+    first level's rooms as tiles of the pyramid, each 8-pixel cell coloured by
+    the steps spent in it (``ExplorationMetrics.binned``, log scale), the start
+    room drawn under its cells, unvisited rooms grey; the start room again,
+    larger; and, with ``estimator``, the novelty of the start room with the
+    player placed in each visited cell (:func:`montezuma_novelty_cells`):
+    low where the agent has spent many steps, high at the places it rarely
+    reached."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+
+    env, state = _montezuma_start()
+    env.ale.restoreState(state)
+    screen = env.ale.getScreenRGB()[_ROOM_ROWS[0]:_ROOM_ROWS[1]]
+    room_h = _ROOM_ROWS[1] - _ROOM_ROWS[0]
+    by_room: dict[int, dict[tuple[int, int], float]] = {}
+    for (room, bx, by), n in visits.items():
+        by_room.setdefault(int(room), {})[(int(bx), int(by))] = float(max(n, 1))  # runs from before the counts: a visited cell counts 1
+    counted = [n for cells in by_room.values() for n in cells.values()]
+    norm = LogNorm(vmin=1, vmax=max(2.0, max(counted, default=2.0)))
+    panels = 3 if estimator is not None else 2
+    fig, axes = plt.subplots(1, panels, figsize=(12 + 3.2 * (panels - 1), 4.6), squeeze=False, layout="constrained",
+                             gridspec_kw={"width_ratios": [9, 2.2, 2.2][:panels]})
+    ax = axes[0, 0]
+    width = max(len(r) for r in MONTEZUMA_PYRAMID)
+    im = None
+    for row, rooms in enumerate(MONTEZUMA_PYRAMID):
+        for i, room in enumerate(rooms):
+            x0, y0 = ((width - len(rooms)) // 2 + i) * 160, row * room_h
+            cells = by_room.get(room)
+            if cells is None:
+                ax.add_patch(plt.Rectangle((x0, y0), 160, room_h, facecolor="0.88", edgecolor="white", lw=2))
+                ax.text(x0 + 80, y0 + room_h / 2, str(room), ha="center", va="center", color="0.55", fontsize=9)
+                continue
+            ax.add_patch(plt.Rectangle((x0, y0), 160, room_h, facecolor="black", edgecolor="white", lw=2))
+            if room == _START_ROOM:
+                ax.imshow(screen, extent=(x0, x0 + 160, y0 + room_h, y0), alpha=0.45, zorder=1)
+            im = _draw_cells(ax, cells, x0, y0, cmap="viridis", norm=norm)
+            ax.text(x0 + 80, y0 + room_h - 6, f"{room}: {len(cells)} cells", color="white", fontsize=7, ha="center", zorder=3,
+                    bbox=dict(facecolor="black", alpha=0.6, lw=0, pad=1))
+    ax.set_xlim(0, width * 160)
+    ax.set_ylim(len(MONTEZUMA_PYRAMID) * room_h, 0)
+    ax.set_aspect("equal")
+    ax.set_xticks([]), ax.set_yticks([])
+    n_cells = sum(len(c) for c in by_room.values())
+    ax.set_title(f"visits: {n_cells} cells of 8 x 8 pixels in {len(by_room)} of the first level's 24 rooms")
+    start = by_room.get(_START_ROOM, {})
+    ax = axes[0, 1]
+    ax.imshow(screen, extent=(0, 160, room_h, 0), alpha=0.45)
+    im = _draw_cells(ax, start, 0, 0, cmap="viridis", norm=norm) or im
+    ax.set_title(f"room {_START_ROOM} (start): steps per cell", fontsize=10)
+    if im is not None:
+        fig.colorbar(im, ax=ax, fraction=0.08, pad=0.03, label="agent steps in the cell")
+    if estimator is not None:
+        ax = axes[0, 2]
+        nov = montezuma_novelty_cells(estimator, start, last_frames=last_frames)
+        ax.imshow(screen, extent=(0, 160, room_h, 0), alpha=0.45)
+        if nov:
+            fig.colorbar(_draw_cells(ax, nov, 0, 0, cmap="magma"), ax=ax, fraction=0.08, pad=0.03, label="novelty B(s), player in the cell")
+        ax.set_title(f"room {_START_ROOM}: novelty at the end", fontsize=10)
+    for ax in axes[0, 1:]:
+        ax.set_xlim(0, 160), ax.set_ylim(room_h, 0)
+        ax.set_xticks([]), ax.set_yticks([])
+    if title:
+        fig.suptitle(title)
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    env.close()
+    return out_png
+
+
+def plot_fetch_coverage(object_cells: dict[tuple[int, int, int], int], gripper_cells: dict[tuple[int, int, int], int], out_png: str | Path,
+                        *, title: str = "") -> Path:
+    """Where the object and the gripper went in a robotics run: the steps spent
+    in each 2 cm cube (``ExplorationMetrics.object_cells`` / ``gripper_cells``),
+    summed over height for a top view (x, y) and over depth for a side view
+    (x, z), log colour scale, all four panels on one scale of metres. The
+    object's cloud stays at its start spots on the table until the arm moves
+    it; the gripper's says how much of the workspace the arm reached."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+
+    clouds = {"object": object_cells, "gripper": gripper_cells}
+    present = {k: v for k, v in clouds.items() if v}
+    cells = np.array([c for v in present.values() for c in v], dtype=np.int64).reshape(-1, 3)
+    lo = cells.min(0) - 1 if len(cells) else np.zeros(3, np.int64)
+    hi = cells.max(0) + 2 if len(cells) else np.ones(3, np.int64)
+    fig, axes = plt.subplots(2, 2, figsize=(10, 8.4), squeeze=False, layout="constrained")
+    vmax = max([n for v in present.values() for n in v.values()], default=2)
+    norm = LogNorm(vmin=1, vmax=max(2, vmax))
+    im = None
+    for row, (name, counts) in enumerate(clouds.items()):
+        for col, (a, b, view) in enumerate(((0, 1, "top view"), (0, 2, "side view"))):
+            ax = axes[row, col]
+            grid = np.zeros((hi[b] - lo[b], hi[a] - lo[a]))
+            for c, n in counts.items():
+                grid[c[b] - lo[b], c[a] - lo[a]] += max(n, 1)  # old runs counted no steps: a cube seen counts 1
+            extent = (lo[a] * OBJECT_BIN, hi[a] * OBJECT_BIN, lo[b] * OBJECT_BIN, hi[b] * OBJECT_BIN)
+            im = ax.imshow(np.where(grid > 0, grid, np.nan), origin="lower", extent=extent, cmap="viridis", norm=norm,
+                           interpolation="nearest", aspect="equal")
+            ax.set_facecolor("0.93")
+            ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)" if b == 1 else "z (m)")
+            ax.set_title(f"{name}, {view}: {len(counts)} cubes of 2 cm" if counts else f"{name}: not tracked on this task")
+            ax.grid(alpha=0.3)
+    fig.colorbar(im, ax=axes, fraction=0.03, pad=0.02, label="steps in the cube (summed over the hidden axis)")
+    if title:
+        fig.suptitle(title)
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
     return out_png

@@ -10,8 +10,8 @@ from .envs.atari import MONTEZUMA_KEY_BITS
 from .envs.factory import task_spec
 
 __all__ = [
-    "CELL_BIN", "DIAGNOSTICS", "OBJECT_BIN", "OBJECT_MOVED", "ExplorationMetrics", "Familiarity", "advantage_logs", "exploration_metrics",
-    "intrinsic_logs",
+    "CELL_BIN", "DIAGNOSTICS", "OBJECT_BIN", "OBJECT_MOVED", "ExplorationMetrics", "Familiarity", "ProgressPostfix", "advantage_logs",
+    "exploration_metrics", "intrinsic_logs",
 ]
 
 #: side of the square bins of Montezuma's (x, y) RAM position for ``train/binned_cells``
@@ -30,7 +30,35 @@ def exploration_metrics(env: str) -> tuple[str, ...]:
 
 
 #: what the intrinsic stream did, drawn beside the exploration metrics
-DIAGNOSTICS = ("train/entropy", "novelty/mean", "novelty/familiarity", "novelty/familiarity_drop", "novelty/intrinsic_reward_std")
+DIAGNOSTICS = ("train/entropy", "novelty/mean", "novelty/intrinsic_reward_mean", "novelty/intrinsic_reward_std", "novelty/familiarity",
+               "novelty/familiarity_drop")
+
+
+class ProgressPostfix:
+    """What the progress bar shows beside SPS: the return, and how far the run
+    explored (Atari: rooms and 8-pixel cells; MiniGrid: success, rooms and
+    cells; robotics: success). A metric logged only in some batches (an
+    episode's return, success) keeps its last value, so the bar never blanks.
+
+    >>> bar = ProgressPostfix()
+    >>> bar({"train/episode_return": 0.0, "train/rooms_visited": 1.0, "train/binned_cells": 42.0, "time/sps": 512.7})
+    {'ret': '0', 'rooms': '1', 'cells': '42', 'sps': '512'}
+    >>> bar({"train/rooms_visited": 2.0, "train/binned_cells": 60.0, "time/sps": 498.1})
+    {'ret': '0', 'rooms': '2', 'cells': '60', 'sps': '498'}
+    """
+
+    #: (log key, label, format), in the order shown; Montezuma's binned cells win over its 1-pixel ones
+    SHOWN = (("train/episode_return", "ret", "{:.3g}"), ("train/success_rate", "success", "{:.2f}"), ("train/rooms_visited", "rooms", "{:.0f}"),
+             ("train/binned_cells", "cells", "{:.0f}"), ("train/cells_visited", "cells", "{:.0f}"), ("time/sps", "sps", "{:.0f}"))
+
+    def __init__(self):
+        self.last: dict[str, str] = {}
+
+    def __call__(self, logs: dict[str, float]) -> dict[str, str]:
+        for key, label, fmt in self.SHOWN:
+            if key in logs and not (label == "cells" and key == "train/cells_visited" and "train/binned_cells" in logs):
+                self.last[label] = fmt.format(int(logs[key]) if label == "sps" else logs[key])
+        return dict(self.last)
 
 
 def intrinsic_logs(batch: TensorDictBase) -> dict[str, float]:
@@ -90,6 +118,23 @@ def _popcount(x: torch.Tensor) -> torch.Tensor:
     return sum((x >> b) & 1 for b in range(8))
 
 
+def _count(counts: dict[tuple[int, ...], int], cells: torch.Tensor) -> None:
+    """Add one step per row of ``cells`` ``[N, d]`` to ``counts``."""
+    where, n = cells.unique(dim=0, return_counts=True)
+    for c, k in zip(map(tuple, where.tolist()), n.tolist()):
+        counts[c] = counts.get(c, 0) + k
+
+
+def _counted(counts: dict[tuple[int, ...], int]) -> list[list[int]]:
+    return [[*c, n] for c, n in sorted(counts.items())]
+
+
+def _uncounted(rows) -> dict[tuple[int, ...], int]:
+    """Back from :func:`_counted`; rows of checkpoints from before the counts
+    hold the cell only (room, x, y or x, y, z), and read as 0 steps."""
+    return {tuple(r[:3]): int(r[3]) if len(r) > 3 else 0 for r in rows}
+
+
 class ExplorationMetrics:
     """Exploration metrics of the collected batches, cumulative over the run.
 
@@ -115,30 +160,34 @@ class ExplorationMetrics:
     ``train/object_moved_rate``, the share of the batch's ended episodes in
     which the object got more than 2 cm (``OBJECT_MOVED``) from its start, and
     ``train/object_cells``, distinct 2 cm cubes (``OBJECT_BIN``) the object
-    has been in.
+    has been in; on Fetch, ``train/gripper_cells``, the same for the gripper.
+    ``object_cells`` / ``gripper_cells`` count the steps spent in each cube
+    (the coverage picture, :func:`~torchrl_adventurer.maps.plot_fetch_coverage`).
     """
 
     def __init__(self):
         self.rooms: set[int] = set()
         self.cells: set[tuple[int, int, int]] = set()
         self.visits: dict[tuple[int, int], int] = {}  # MiniGrid: steps spent on each (x, y)
-        self.binned: set[tuple[int, int, int]] = set()
-        self.object_cells: set[tuple[int, int, int]] = set()
+        self.binned: dict[tuple[int, int, int], int] = {}  # Montezuma: steps spent in each (room, x // 8, y // 8)
+        self.object_cells: dict[tuple[int, int, int], int] = {}  # robotics: steps the object spent in each 2 cm cube
+        self.gripper_cells: dict[tuple[int, int, int], int] = {}  # Fetch: steps the gripper spent in each
         self.key_pickups = 0
         self.doors_opened = 0
 
     def state_dict(self) -> dict:
         return {
-            "rooms": sorted(self.rooms), "cells": [list(c) for c in sorted(self.cells)], "binned": [list(c) for c in sorted(self.binned)],
-            "object_cells": [list(c) for c in sorted(self.object_cells)], "key_pickups": self.key_pickups, "doors_opened": self.doors_opened,
+            "rooms": sorted(self.rooms), "cells": [list(c) for c in sorted(self.cells)], "binned": _counted(self.binned),
+            "object_cells": _counted(self.object_cells), "gripper_cells": _counted(self.gripper_cells), "key_pickups": self.key_pickups, "doors_opened": self.doors_opened,
             "visits": [[x, y, n] for (x, y), n in sorted(self.visits.items())],
         }
 
     def load_state_dict(self, state: dict) -> None:
         self.rooms = set(state["rooms"])
         self.cells = {tuple(c) for c in state["cells"]}
-        self.binned = {tuple(c) for c in state.get("binned", ())}
-        self.object_cells = {tuple(c) for c in state.get("object_cells", ())}
+        self.binned = _uncounted(state.get("binned", ()))
+        self.object_cells = _uncounted(state.get("object_cells", ()))
+        self.gripper_cells = _uncounted(state.get("gripper_cells", ()))
         self.key_pickups = int(state.get("key_pickups", 0))
         self.doors_opened = int(state.get("doors_opened", 0))
         self.visits = {(x, y): n for x, y, n in state.get("visits", ())}
@@ -156,9 +205,11 @@ class ExplorationMetrics:
                 moved = nxt.get(K.OBJECT_DISPLACEMENT).reshape(done.shape)[done] > OBJECT_MOVED
                 out["train/object_moved_rate"] = float(moved.float().mean())
         if K.OBJECT_POSITION in nxt.keys():
-            pos = torch.div(nxt.get(K.OBJECT_POSITION).reshape(-1, 3), OBJECT_BIN, rounding_mode="floor").long()
-            self.object_cells.update(map(tuple, pos.unique(dim=0).tolist()))
+            _count(self.object_cells, torch.div(nxt.get(K.OBJECT_POSITION).reshape(-1, 3), OBJECT_BIN, rounding_mode="floor").long())
             out["train/object_cells"] = float(len(self.object_cells))
+        if K.GRIPPER_POSITION in nxt.keys():
+            _count(self.gripper_cells, torch.div(nxt.get(K.GRIPPER_POSITION).reshape(-1, 3), OBJECT_BIN, rounding_mode="floor").long())
+            out["train/gripper_cells"] = float(len(self.gripper_cells))
         if K.RESET_FROM_MEMORY in nxt.keys():
             flags = nxt.get(K.RESET_FROM_MEMORY).reshape(done.shape)
             if done.any():
@@ -180,7 +231,7 @@ class ExplorationMetrics:
             cells = ram[:, :3]
             self.cells.update(map(tuple, cells.unique(dim=0).tolist()))
             binned = torch.stack([cells[:, 0], cells[:, 1] // CELL_BIN, cells[:, 2] // CELL_BIN], -1)
-            self.binned.update(map(tuple, binned.unique(dim=0).tolist()))
+            _count(self.binned, binned)
             self.rooms.update(cells[:, 0].unique().tolist())
             out["train/rooms_visited"] = float(len(self.rooms))
             out["train/cells_visited"] = float(len(self.cells))

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["read_scalar", "plot_runs"]
+__all__ = ["exploration_curves", "plot_run_pictures", "plot_runs", "read_scalar", "redraw_run_pictures"]
 
 
 def read_scalar(run_dir: str | Path, metric: str, max_frames: int | None = None) -> np.ndarray:
@@ -31,6 +32,25 @@ def _label(run_dir: Path) -> str:
         novelty = c.get("novelty", "?")
         return f"{c.get('env', '?')} / " + ("ppo" if novelty == "none" else f"ppo + {novelty}") + (" / resettable" if c.get("resettable") else "")
     return run_dir.name
+
+
+def exploration_curves(run_dirs: list[str | Path]) -> tuple[str, ...]:
+    """The curves that show exploration, of the runs' tasks (binned cells and
+    rooms, success, object cells, ...: :func:`~torchrl_adventurer.metrics.exploration_metrics`),
+    then what the intrinsic stream did (policy entropy, novelty mean,
+    intrinsic reward mean and std, familiarisation:
+    :data:`~torchrl_adventurer.metrics.DIAGNOSTICS`), each only if some run logged it."""
+    from .metrics import DIAGNOSTICS, exploration_metrics
+
+    envs = []
+    for d in map(Path, run_dirs):
+        cfg = d / "config.json"
+        env = json.loads(cfg.read_text()).get("env") if cfg.is_file() else None
+        if env is not None and env not in envs:
+            envs.append(env)
+    names = dict.fromkeys(m for env in envs for m in exploration_metrics(env))
+    names.update(dict.fromkeys(DIAGNOSTICS))
+    return tuple(m for m in names if any(len(read_scalar(d, m)) for d in run_dirs))
 
 
 def plot_runs(run_dirs: list[str | Path], out_png: str | Path, metrics: tuple[str, ...] = ("train/episode_return",), points: int = 50, max_frames: int | None = None, columns: int = 3) -> Path:
@@ -79,16 +99,55 @@ def plot_runs(run_dirs: list[str | Path], out_png: str | Path, metrics: tuple[st
 def plot_run_pictures(run_dir: str | Path, env: str, metrics, *, estimator=None, layout_seed: int | None = 1, title: str = "") -> list[Path]:
     """A finished run's pictures: ``curves.png`` (its exploration metrics, and
     the diagnostics of the intrinsic stream when it had an estimator) and, on
-    a MiniGrid task with a fixed layout, ``maps.png`` (visits and novelty per
-    cell, from ``metrics.visits``)."""
+    a MiniGrid task with a fixed layout or on Montezuma, ``maps.png`` (visits
+    and novelty per cell, from ``metrics.visits`` / ``metrics.binned``); on a
+    robotics task, ``coverage.png`` (object and gripper positions)."""
     from .envs.factory import task_spec
     from .metrics import DIAGNOSTICS, exploration_metrics
 
     run_dir = Path(run_dir)
-    names = (*exploration_metrics(env), *(DIAGNOSTICS if estimator is not None else DIAGNOSTICS[:1]))
+    names = exploration_curves([run_dir]) or (*exploration_metrics(env), *DIAGNOSTICS[:1])
     out = [plot_runs([run_dir], run_dir / "curves.png", metrics=names)]
-    if task_spec(env).family == "minigrid" and layout_seed is not None:
+    task = task_spec(env)
+    if task.family == "minigrid" and layout_seed is not None:
         from .maps import plot_minigrid_maps
 
         out.append(plot_minigrid_maps(env, metrics.visits, run_dir / "maps.png", estimator=estimator, layout_seed=layout_seed, title=title))
+    elif env == "montezuma":
+        from .maps import plot_montezuma_maps
+
+        out.append(plot_montezuma_maps(metrics.binned, run_dir / "maps.png", estimator=estimator, last_frames=task.estimator_frames, title=title))
+    elif task.family == "robotics":
+        from .maps import plot_fetch_coverage
+
+        out.append(plot_fetch_coverage(metrics.object_cells, metrics.gripper_cells, run_dir / "coverage.png", title=title))
     return out
+
+
+def redraw_run_pictures(run_dir: str | Path) -> list[Path]:
+    """:func:`plot_run_pictures` of a run folder from its ``config.json`` and
+    ``checkpoint.pt`` (the metrics' visit counts and the estimator as last
+    saved): the pictures of a run stopped early, or drawn again after a change
+    of the plotting code."""
+    from .checkpoint import load_checkpoint
+    from .collection import make_novelty
+    from .config import PPOConfig
+    from .envs.factory import make_env, task_spec
+    from .metrics import ExplorationMetrics
+
+    run_dir = Path(run_dir)
+    saved = json.loads((run_dir / "config.json").read_text())
+    cfg = PPOConfig(**{f.name: saved[f.name] for f in dataclasses.fields(PPOConfig) if f.name in saved})
+    ckpt = load_checkpoint(run_dir / "checkpoint.pt")
+    metrics = ExplorationMetrics()
+    metrics.load_state_dict(ckpt["parts"]["metrics"])
+    estimator = None
+    if cfg.novelty != "none":
+        env = make_env(cfg.env, **cfg.env_kwargs())
+        novelty = make_novelty(cfg.novelty, env.observation_spec, task_spec(cfg.env), **cfg.estimator_kwargs())
+        env.close()
+        novelty.estimator.load_state_dict(ckpt["parts"]["estimator"])
+        estimator = novelty.estimator
+    frames = ckpt["counters"]["frames"]
+    return plot_run_pictures(run_dir, cfg.env, metrics, estimator=estimator, layout_seed=cfg.layout_seed,
+                             title=f"{cfg.env}, {cfg.novelty}, {frames:,} frames")

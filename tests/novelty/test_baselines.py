@@ -32,7 +32,8 @@ def test_make_estimator_for_images_and_vectors(name, shape):
     torch.testing.assert_close(clone.score(obs), est.score(obs), rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("name, bound", [("rnd", 0.95), ("vae", 0.95), ("gaex", 0.7), ("bigan_lg", 0.9), ("bigan_ld", 0.6)])
+# measured (seed 0, 200 steps): rnd, bigan, bigan_lg, bigan_ld 1.000, vae 0.994, gaex 0.986
+@pytest.mark.parametrize("name, bound", [("rnd", 0.98), ("vae", 0.97), ("gaex", 0.95), ("bigan", 0.98), ("bigan_lg", 0.98), ("bigan_ld", 0.98)])
 def test_vector_estimators_find_off_plane_states_novel(name, bound):
     torch.manual_seed(0)
     basis = torch.randn(3, 31)

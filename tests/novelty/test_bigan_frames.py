@@ -1,9 +1,10 @@
 """Issue 2, item 8: BiGAN novelty on real Montezuma frames with default settings."""
 
+import pytest
 import torch
 
 from torchrl_adventurer.validation import auroc
-from torchrl_adventurer.novelty import BiGANNovelty, NoveltyTrainer
+from torchrl_adventurer.novelty import BiGANNovelty, NoveltyTrainer, make_estimator
 
 STEPS, BATCH = 200, 64
 
@@ -14,12 +15,33 @@ def _fit(data: torch.Tensor, steps: int = STEPS) -> BiGANNovelty:
     return est.eval()
 
 
-def test_montezuma_trained_bigan_finds_mirrored_and_other_game_novel(atari_frames):
-    est = _fit(atari_frames["train"])
+@pytest.fixture(scope="module")
+def montezuma_bigan(atari_frames):
+    """A BiGAN fitted to the Montezuma training frames, shared by the tests that only score."""
+    torch.manual_seed(0)  # the autouse seed fixture runs after module-scoped fixtures
+    return _fit(atari_frames["train"])
+
+
+def test_montezuma_trained_bigan_finds_mirrored_and_other_game_novel(atari_frames, montezuma_bigan):
+    est = montezuma_bigan
     heldout = atari_frames["heldout"]
     familiar = est.score(heldout)
     assert auroc(familiar, est.score(heldout.flip(-1))) >= 0.9
     assert auroc(familiar, est.score(atari_frames["other"])) >= 0.9
+
+
+def test_discriminator_feature_term_alone_separates_frames(atari_frames, montezuma_bigan):
+    """Eq. 4's (1 - alpha) L_D term on its own (bigan_ld, the fitted weights): it must
+    separate as well as the full score, or the frame tests above pass without it.
+    Measured 1.000 against mirrored frames and against Breakout (seed 0, 200 steps;
+    L_G alone also 1.000). With the term dropped from the score bigan_ld scores 0
+    everywhere (AUROC 0.5)."""
+    ld = make_estimator("bigan_ld", (1, 84, 84))
+    ld.load_state_dict(montezuma_bigan.state_dict())
+    heldout = atari_frames["heldout"]
+    familiar = ld.score(heldout)
+    assert auroc(familiar, ld.score(heldout.flip(-1))) >= 0.95
+    assert auroc(familiar, ld.score(atari_frames["other"])) >= 0.95
 
 
 def test_other_game_stops_being_novel_once_trained_on(atari_frames):

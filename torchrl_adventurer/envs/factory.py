@@ -81,7 +81,9 @@ def _gym_env(name: str, *, seed: int, sticky_prob: float, max_episode_steps: int
         return make_minigrid_gym(name, layout_seed=layout_seed, max_episode_steps=max_episode_steps, seed=seed), {"is_success": ()}
     if family == "atari":
         return make_atari_gym(name, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps or 4500, seed=seed), {}
-    return make_robotics_gym(name, max_episode_steps=max_episode_steps, seed=seed), {"is_success": (), "object_position": (3,), "object_displacement": ()}
+    env = make_robotics_gym(name, max_episode_steps=max_episode_steps, seed=seed)
+    info = {"is_success": (), "object_position": (3,), "object_displacement": (), **({"gripper_position": (3,)} if env.fetch else {})}
+    return env, info
 
 
 def _wrap(gym_env, info_shapes: dict[str, tuple[int, ...]], batch: tuple[int, ...], *, discrete: bool, seed: int) -> EnvBase:

@@ -24,7 +24,9 @@ class FlatGoalObservation(gym.ObservationWrapper):
     first 3 values of ``achieved_goal``: the object's or block's position) and
     ``object_displacement``, the largest distance the object has been from
     where the episode started it (metres). In FetchPickAndPlace a random arm
-    rarely touches the cube; a moved object is the first sign of exploration."""
+    rarely touches the cube; a moved object is the first sign of exploration.
+    On the Fetch tasks ``info`` carries ``gripper_position`` too (the first 3
+    values of Fetch's ``observation``, ``grip_pos``): where the arm went."""
 
     KEYS = ("observation", "desired_goal", "achieved_goal")
 
@@ -35,6 +37,7 @@ class FlatGoalObservation(gym.ObservationWrapper):
             raise ValueError(f"FlatGoalObservation needs a goal-conditioned Dict space with {self.KEYS}, got {space}")
         dim = sum(int(np.prod(space[k].shape)) for k in self.KEYS)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
+        self.fetch = self._env_id().startswith("Fetch")
 
     def observation(self, obs):
         return np.concatenate([np.asarray(obs[k], np.float32).ravel() for k in self.KEYS])
@@ -44,7 +47,10 @@ class FlatGoalObservation(gym.ObservationWrapper):
         if start:
             self._start, self._moved = pos.copy(), 0.0
         self._moved = max(self._moved, float(np.linalg.norm(pos - self._start)))
-        return {**info, "object_position": pos, "object_displacement": np.float32(self._moved)}
+        info = {**info, "object_position": pos, "object_displacement": np.float32(self._moved)}
+        if self.fetch:
+            info["gripper_position"] = np.asarray(obs["observation"], np.float32).ravel()[:3]
+        return info
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)

@@ -1,0 +1,94 @@
+"""The recipe wires the config into the parts it builds: the advantage's
+discounts and weight, the estimator class, a PPO update that moves the
+networks, and one weight sync per iteration that the workers act on."""
+
+import pytest
+import torch
+
+from torchrl_adventurer import load_recipe
+from torchrl_adventurer.novelty import BiGANNovelty, GAEXNovelty, RNDNovelty, VAENovelty
+
+from test_recipe import SMALL_NETS, TINY
+from test_resume import _catch
+
+
+def _main(recipe, tmp_path, *args):
+    return recipe.main([*TINY, SMALL_NETS, f"output_dir={tmp_path}", *args])
+
+
+@pytest.mark.parametrize("novelty, beta", [("rnd", 0.37), ("none", 0.0)])
+def test_the_configs_discounts_and_beta_reach_dual_gae(novelty, beta, tmp_path, monkeypatch):
+    recipe = load_recipe("ppo_adventurer")
+    caught: dict[str, list] = {}
+    _catch(monkeypatch, recipe, "DualGAE", caught)
+    _main(recipe, tmp_path, "env=multiroom", f"novelty={novelty}", "gamma_ext=0.91", "gamma_int=0.97", "lmbda=0.83", "beta=0.37",
+          "total_frames=64")
+    (gae,) = caught["DualGAE"]
+    assert (float(gae.gamma_ext), float(gae.gamma_int), float(gae.lmbda), float(gae.beta)) == pytest.approx((0.91, 0.97, 0.83, beta))
+
+
+@pytest.mark.parametrize("novelty, cls, alpha", [("bigan", BiGANNovelty, 0.9), ("bigan_lg", BiGANNovelty, 1.0),
+                                                  ("bigan_ld", BiGANNovelty, 0.0), ("rnd", RNDNovelty, None),
+                                                  ("vae", VAENovelty, None), ("gaex", GAEXNovelty, None)])
+def test_novelty_builds_that_estimator_and_trains_it(novelty, cls, alpha, tmp_path, monkeypatch):
+    recipe = load_recipe("ppo_adventurer")
+    caught: dict[str, list] = {}
+    _catch(monkeypatch, recipe, "NoveltyTrainer", caught)
+    _main(recipe, tmp_path, "env=multiroom", f"novelty={novelty}", "total_frames=64")
+    (trainer,) = caught["NoveltyTrainer"]
+    assert type(trainer.estimator) is cls
+    if alpha is not None:
+        assert trainer.estimator.alpha == alpha
+    assert all(opt.state for opt in trainer.optimizers.values())  # each of its optimisers stepped on the batch
+
+
+def test_ppo_moves_the_actor_and_critic(tmp_path, monkeypatch):
+    recipe = load_recipe("ppo_adventurer")
+    built = {}
+    make_models = recipe.make_models
+
+    def keep(*a, **k):
+        models = make_models(*a, **k)
+        built["before"] = {n: {k: v.clone() for k, v in m.state_dict().items()} for n, m in zip(("actor", "critic"), models[:2])}
+        built["models"] = models
+        return models
+
+    monkeypatch.setattr(recipe, "make_models", keep)
+    _main(recipe, tmp_path, "env=multiroom", "novelty=none", "total_frames=64")
+    for name, module in zip(("actor", "critic"), built["models"][:2]):
+        moved = [k for k, v in module.state_dict().items() if not torch.equal(v, built["before"][name][k])]
+        assert moved, f"the PPO update left every {name} weight where it was"
+
+
+def test_the_recipe_syncs_worker_weights_once_per_iteration_and_workers_act_on_them(tmp_path, monkeypatch):
+    """With collector=multi, each batch after the first was collected with the
+    policy the previous PPO update left: its action log-probs are the
+    learner's actor's, which they would not be without the sync."""
+    recipe = load_recipe("ppo_adventurer")
+    syncs, checked, actors = [], [], []
+    make_collector, ppo_update = recipe.make_collector, recipe.ppo_update
+
+    def counting(env_fn, actor, **k):
+        actors.append(actor)
+        collector = make_collector(env_fn, actor, **k)
+        sync = collector.update_policy_weights_
+
+        def counted(*args, **kwargs):
+            syncs.append(len(checked))
+            return sync(*args, **kwargs)
+
+        collector.update_policy_weights_ = counted
+        return collector
+
+    def check_log_probs(loss_fn, optim, batch, **kwargs):
+        (actor,) = actors
+        with torch.no_grad():
+            log_prob = actor.get_dist(batch.exclude("action_log_prob").clone()).log_prob(batch["action"])
+        checked.append(bool(torch.allclose(batch["action_log_prob"], log_prob, rtol=1e-4, atol=1e-4)))
+        return ppo_update(loss_fn, optim, batch, **kwargs)
+
+    monkeypatch.setattr(recipe, "make_collector", counting)
+    monkeypatch.setattr(recipe, "ppo_update", check_log_probs)
+    _main(recipe, tmp_path, "env=multiroom", "novelty=rnd", "collector=multi", "num_workers=2", "total_frames=192")
+    assert syncs == [1, 2, 3]  # once per iteration, after its PPO update
+    assert checked == [True, True, True]
