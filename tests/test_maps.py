@@ -91,3 +91,13 @@ def test_fetch_reports_its_gripper_and_the_metrics_count_steps_per_cube():
     again.load_state_dict(metrics.state_dict())
     assert again.gripper_cells == metrics.gripper_cells and again.object_cells == metrics.object_cells
     env.close()
+
+
+def test_rank_correlation_is_spearmans():
+    from torchrl_adventurer.maps import rank_correlation
+
+    assert rank_correlation([1, 5, 9, 40], [0.9, 0.5, 0.4, 0.1]) == pytest.approx(-1.0)  # monotone, whatever the scales
+    assert rank_correlation([1, 2, 3, 4], [1, 3, 2, 4]) == pytest.approx(0.8)  # 1 - 6 * 2 / (4 * 15)
+    assert np.isnan(rank_correlation([1, 2], [2, 1]))
+    with pytest.raises(ValueError, match="one length"):
+        rank_correlation([1, 2, 3], [1, 2])

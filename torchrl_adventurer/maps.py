@@ -19,7 +19,7 @@ from .metrics import CELL_BIN, OBJECT_BIN
 from .novelty.base import NoveltyEstimator
 
 __all__ = ["MONTEZUMA_PYRAMID", "minigrid_novelty_grid", "montezuma_novelty_cells", "plot_fetch_coverage", "plot_minigrid_maps",
-           "plot_montezuma_maps", "reachable_cells"]
+           "plot_montezuma_maps", "rank_correlation", "reachable_cells"]
 
 #: the first level's 24 rooms, row by row from the top, centred as on the game's map (room 1 is the start)
 MONTEZUMA_PYRAMID = ((0, 1, 2), (3, 4, 5, 6, 7), (8, 9, 10, 11, 12, 13, 14), (15, 16, 17, 18, 19, 20, 21, 22, 23))
@@ -28,6 +28,19 @@ _ROOM_ROWS = (47, 210)
 #: screen row of the player's middle = _Y_TOP - RAM y (measured with ale-py: y = 148 -> rows 162-175, y = 235 -> 75-88)
 _Y_TOP = 316
 _START_ROOM = 1
+
+
+def rank_correlation(a, b) -> float:
+    """Spearman's rank correlation of two equally long sequences (ties by
+    order; NaN for fewer than 3 values): how closely novelty falls as the
+    steps spent in a place grow, whatever the two scales."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) != len(b):
+        raise ValueError(f"rank_correlation needs sequences of one length, got {len(a)} and {len(b)}")
+    if len(a) < 3:
+        return float("nan")
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ra, rb)[0, 1])
 
 
 def reachable_cells(u) -> set[tuple[int, int]]:
@@ -107,7 +120,9 @@ def plot_minigrid_maps(task: str, visits: dict[tuple[int, int], int], out_png: s
         axes[2].imshow(layout, extent=extent, alpha=0.35)
         im = axes[2].imshow(nov, extent=extent, cmap="magma")
         fig.colorbar(im, ax=axes[2], fraction=0.046, label="novelty B(s) of the view")
-        axes[2].set_title("novelty of the view from each cell")
+        both = [(n, nov[y, x]) for (x, y), n in visits.items() if np.isfinite(nov[y, x])]
+        rho = rank_correlation(*zip(*both)) if len(both) >= 3 else float("nan")
+        axes[2].set_title(f"novelty of the view from each cell\n(rank corr. with steps: {rho:.2f})")
     for ax in axes:
         ax.set_xticks([]), ax.set_yticks([])
         ax.set_xlim(box[0], box[1]), ax.set_ylim(box[2], box[3])
@@ -249,7 +264,8 @@ def plot_montezuma_maps(visits: dict[tuple[int, int, int], int], out_png: str | 
         ax.imshow(screen, extent=(0, 160, room_h, 0), alpha=0.45)
         if nov:
             fig.colorbar(_draw_cells(ax, nov, 0, 0, cmap="magma"), ax=ax, fraction=0.08, pad=0.03, label="novelty B(s), player in the cell")
-        ax.set_title(f"room {_START_ROOM}: novelty at the end", fontsize=10)
+        rho = rank_correlation([start[c] for c in nov], list(nov.values())) if nov else float("nan")
+        ax.set_title(f"room {_START_ROOM}: novelty at the end\n(rank corr. with steps: {rho:.2f})", fontsize=10)
     for ax in axes[0, 1:]:
         ax.set_xlim(0, 160), ax.set_ylim(room_h, 0)
         ax.set_xticks([]), ax.set_yticks([])
