@@ -162,10 +162,13 @@ class PPOConfig:
             errs.append(f"env={self.env!r} is not one of {', '.join(ENV_NAMES)}")
         if self.novelty != "none" and self.novelty not in estimator_names():
             errs.append(f"novelty={self.novelty!r} is not one of none, {', '.join(estimator_names())}")
-        for name in ("total_frames", "num_envs", "rollout_steps", "num_workers", "num_collectors", "num_workers_per_collector", "ppo_epochs", "num_minibatches", "checkpoint_every", "novelty_minibatches", "novelty_epochs", "memory_size",
-                     "novelty_max_failures"):
+        counts = ("total_frames", "num_envs", "rollout_steps", "num_workers", "num_collectors", "num_workers_per_collector", "ppo_epochs",
+                  "num_minibatches", "checkpoint_every", "novelty_minibatches", "novelty_epochs", "memory_size", "novelty_max_failures")
+        for name in counts:
             if getattr(self, name) <= 0:
                 errs.append(f"{name} must be positive, got {getattr(self, name)}")
+        if errs and any(getattr(self, n) <= 0 for n in counts):  # the checks below divide by them
+            raise ValueError("bad config: " + "; ".join(errs))
         for name in ("alpha", "gamma_ext", "gamma_int", "lmbda", "sticky_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 errs.append(f"{name} must lie in [0, 1], got {getattr(self, name)}")

@@ -1,0 +1,190 @@
+"""Every error that ``torchrl_adventurer.config`` raises for a bad command line.
+
+One case per error site: each ``errs.append`` of ``PPOConfig.validate`` and each
+``raise`` of ``_convert`` / ``parse_overrides``. Each case gives the overrides
+that trigger the error and a regex of the message that names the key (and, where
+the message has one, the bad value). ``test_every_config_error_has_a_case`` fails
+when an error is added to config.py without a case here.
+"""
+
+from __future__ import annotations
+
+import ast
+import inspect
+import sys
+import textwrap
+import typing
+
+import pytest
+
+from torchrl_adventurer import config
+from torchrl_adventurer.config import PPOConfig, parse_cli, parse_overrides
+
+#: (id, overrides, message regex); grouped by the function whose error site they hit
+VALIDATE_CASES = [
+    ("env", ["env=pong"], r"env='pong' is not one of montezuma, "),
+    ("novelty", ["novelty=bogus"], r"novelty='bogus' is not one of none, .*bigan"),
+    ("positive", ["total_frames=0"], r"total_frames must be positive, got 0"),
+    ("unit_interval", ["gamma_ext=1.5"], r"gamma_ext must lie in \[0, 1\], got 1\.5"),
+    ("novelty_fraction", ["novelty_fraction=0"], r"novelty_fraction must lie in \(0, 1\], got 0\.0"),
+    ("novelty_lr", ["novelty_lr=0"], r"novelty_lr must be positive, or none .*, got 0\.0"),
+    # names both keys and neither value (see the report)
+    ("beta_lr", ["beta=-1"], r"beta must be >= 0 and lr > 0"),
+    ("max_episode_steps", ["max_episode_steps=0"], r"max_episode_steps must be positive or none .*, got 0"),
+    ("layout_seed", ["layout_seed=-1"], r"layout_seed must be >= 0, or none .*, got -1"),
+    ("intrinsic_norm_decay", ["intrinsic_norm_decay=1"], r"intrinsic_norm_decay must lie in \(0, 1\), or be none .*, got 1\.0"),
+    ("obs_norm_warmup", ["obs_norm_warmup=-1"], r"obs_norm_warmup must be >= 0, got -1"),
+    ("random_policy", ["policy=random"], r"policy=random trains nothing: set novelty=none \(and resettable=false\)"),
+    ("resettable_without_novelty", ["novelty=none", "resettable=true"], r"resettable=true needs a novelty estimator \(novelty=none"),
+    # names both keys and neither value (see the report)
+    ("eval", ["eval_every=-1"], r"eval_every must be >= 0 and eval_max_steps > 0"),
+    ("ray_num_envs", ["collector=ray", "num_envs=3"],
+     r"num_envs=3 must be a multiple of num_collectors \* num_workers_per_collector = 2"),
+    ("ray_resettable", ["collector=ray", "resettable=true", "num_workers_per_collector=2", "num_envs=8"],
+     r"resettable=true with collector=ray .*: set num_workers_per_collector=1"),
+    ("ray_keys", ["ray_address=auto"], r"ray_address and num_workers_per_collector are collector=ray keys: set collector=ray"),
+    ("multi_keys", ["mp_start_method=spawn"], r"mp_start_method is a collector=multi key: set collector=multi"),
+    ("multi_num_envs", ["collector=multi", "num_envs=3", "num_workers=2"], r"num_envs=3 must be a multiple of num_workers=2"),
+    ("minibatches", ["num_minibatches=3"], r"the batch \(num_envs \* rollout_steps = 1024\) must split into num_minibatches=3"),
+    ("device", ["device=tpu"], r"device='tpu' must be cpu or cuda"),
+]
+CONVERT_CASES = [
+    ("literal", ["collector=threads"], r"bad value for collector: collector='threads': choose one of single, multi, ray"),
+    ("bool", ["progress=maybe"], r"bad value for progress: progress='maybe': expected true or false"),
+    ("int", ["seed=1.5"], r"bad value for seed: seed='1\.5': expected an integer"),
+    ("dict", ["novelty_kwargs=[1]"], r"bad value for novelty_kwargs: novelty_kwargs='\[1\]': expected a JSON object"),
+]
+PARSE_OVERRIDES_CASES = [
+    ("not_key_value", ["total_frames"], r"argument 'total_frames' is not key=value"),
+    ("renamed", ['extra={"latent_dim": 8}'], r"config key 'extra' is now 'novelty_kwargs'"),
+    ("unknown_key", ["evn=montezuma"], r"unknown config key 'evn'; known keys: env, "),
+]
+CASES = {"validate": VALIDATE_CASES, "_convert": CONVERT_CASES, "parse_overrides": PARSE_OVERRIDES_CASES}
+ALL_CASES = [case for cases in CASES.values() for case in cases]
+
+
+@pytest.mark.parametrize(("overrides", "message"), [pytest.param(o, m, id=i) for i, o, m in ALL_CASES])
+def test_a_bad_config_raises_an_error_naming_the_problem(overrides, message):
+    with pytest.raises(ValueError, match=message) as info:
+        parse_overrides(overrides)
+    if str(info.value).startswith("bad config: "):  # validate joins its errors with "; "
+        assert "; " not in str(info.value), f"{overrides} triggers more than one error: make the case specific"
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        pytest.param(["lr=abc"], r"bad value for lr: could not convert string to float: 'abc'", id="float"),
+        pytest.param(["seed=abc"], r"bad value for seed: could not convert string to float: 'abc'", id="int_not_a_number"),
+        pytest.param(["seed="], r"bad value for seed: could not convert string to float: ''", id="int_empty"),
+        # json's message names the position, not the value (see the report)
+        pytest.param(["novelty_kwargs={bad"], r"bad value for novelty_kwargs: Expecting property name", id="json"),
+    ],
+)
+def test_errors_python_raises_while_parsing_a_value_name_the_key(overrides, message):
+    """float() and json.loads() errors inside _convert, re-raised by parse_overrides' except clause."""
+    with pytest.raises(ValueError, match=message):
+        parse_overrides(overrides)
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        pytest.param(["num_minibatches=0"], id="num_minibatches"),
+        pytest.param(["collector=multi", "num_workers=0"], id="num_workers"),
+        pytest.param(["collector=ray", "num_collectors=0"], id="num_collectors"),
+    ],
+)
+def test_a_zero_divisor_is_reported_as_not_positive(overrides):
+    key = overrides[-1].split("=")[0]
+    with pytest.raises(ValueError, match=f"{key} must be positive, got 0"):
+        parse_overrides(overrides)
+
+
+# ---- every error site of config.py has a case
+
+
+def _error_sites(func) -> list[int]:
+    """Line numbers (in config.py) of the errors a function raises: every
+    ``errs.append(...)`` and every ``raise`` but the two that only relay others
+    (validate's ``raise ValueError("bad config: " + "; ".join(errs))`` and
+    parse_overrides' re-raise in its ``except`` clause)."""
+    lines, start = inspect.getsourcelines(func)
+    tree = ast.parse(textwrap.dedent("".join(lines)))
+    relays = {id(n) for handler in ast.walk(tree) if isinstance(handler, ast.ExceptHandler) for n in ast.walk(handler)}
+    sites = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "append" \
+                and isinstance(node.func.value, ast.Name) and node.func.value.id == "errs":
+            sites.append(node.lineno)
+        elif isinstance(node, ast.Raise) and id(node) not in relays \
+                and not any(isinstance(n, ast.Name) and n.id == "errs" for n in ast.walk(node)):
+            sites.append(node.lineno)
+    return sorted(start + line - 1 for line in sites)
+
+
+FUNCS = {"validate": PPOConfig.validate, "_convert": config._convert, "parse_overrides": config.parse_overrides}
+
+
+def _lines_run(overrides) -> set[int]:
+    """The lines of FUNCS that ``parse_overrides(overrides)`` runs."""
+    codes = {f.__code__ for f in FUNCS.values()}
+    run: set[int] = set()
+
+    def local(frame, event, arg):
+        if event == "line":
+            run.add(frame.f_lineno)
+        return local
+
+    def tracer(frame, event, arg):
+        return local if frame.f_code in codes else None
+
+    old = sys.gettrace()
+    sys.settrace(tracer)
+    try:
+        parse_overrides(overrides)
+    except ValueError:
+        pass
+    finally:
+        sys.settrace(old)
+    return run
+
+
+def test_every_config_error_has_a_case():
+    for name, func in FUNCS.items():
+        sites = _error_sites(func)
+        assert len(sites) == len(CASES[name]), (
+            f"config.{name} has {len(sites)} error sites (lines {sites}) but tests/test_config.py has "
+            f"{len(CASES[name])} cases for it: give a new error a case")
+        # each case reaches exactly one of the function's error sites, and no two cases the same one
+        hit = {}
+        for case_id, overrides, _ in CASES[name]:
+            reached = sorted(_lines_run(overrides) & set(sites))
+            assert len(reached) == 1, f"case {case_id} reaches error sites {reached} of config.{name}, not exactly one"
+            assert reached[0] not in hit, f"cases {hit.get(reached[0])} and {case_id} both reach config.py:{reached[0]}"
+            hit[reached[0]] = case_id
+        assert sorted(hit) == sites
+
+
+# ---- the command line
+
+
+def test_parse_cli_help_prints_every_key_and_exits_0(capsys):
+    with pytest.raises(SystemExit) as info:
+        parse_cli(["--help"])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert all(f"  {key}=" in out for key in typing.get_type_hints(PPOConfig))
+
+
+@pytest.mark.parametrize("overrides", [pytest.param(o, id=i) for i, o, _ in ALL_CASES[:1] + CONVERT_CASES[:1] + PARSE_OVERRIDES_CASES])
+def test_parse_cli_reports_a_bad_argument_in_one_line_and_exits_2(overrides, capsys):
+    with pytest.raises(SystemExit) as info:
+        parse_cli(overrides)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.endswith(" (see --help)\n") and err.count("\n") == 1
+
+
+def test_parse_cli_returns_the_config():
+    assert parse_cli(["total_frames=4096", "progress=false"]) == parse_overrides(["total_frames=4096", "progress=false"])
