@@ -29,7 +29,8 @@ VALIDATE_CASES = [
     ("novelty_fraction", ["novelty_fraction=0"], r"novelty_fraction must lie in \(0, 1\], got 0\.0"),
     ("novelty_lr", ["novelty_lr=0"], r"novelty_lr must be positive, or none .*, got 0\.0"),
     # names both keys and neither value (see the report)
-    ("beta_lr", ["beta=-1"], r"beta must be >= 0 and lr > 0"),
+    ("beta", ["beta=-1"], r"beta must be >= 0, got -1.0"),
+    ("lr", ["lr=nan"], r"lr must be positive, got nan"),
     ("max_episode_steps", ["max_episode_steps=0"], r"max_episode_steps must be positive or none .*, got 0"),
     ("layout_seed", ["layout_seed=-1"], r"layout_seed must be >= 0, or none .*, got -1"),
     ("intrinsic_norm_decay", ["intrinsic_norm_decay=1"], r"intrinsic_norm_decay must lie in \(0, 1\), or be none .*, got 1\.0"),
@@ -37,7 +38,8 @@ VALIDATE_CASES = [
     ("random_policy", ["policy=random"], r"policy=random trains nothing: set novelty=none \(and resettable=false\)"),
     ("resettable_without_novelty", ["novelty=none", "resettable=true"], r"resettable=true needs a novelty estimator \(novelty=none"),
     # names both keys and neither value (see the report)
-    ("eval", ["eval_every=-1"], r"eval_every must be >= 0 and eval_max_steps > 0"),
+    ("eval_every", ["eval_every=-1"], r"eval_every must be >= 0 \(0: no evaluation\), got -1"),
+    ("eval_max_steps", ["eval_max_steps=0"], r"eval_max_steps must be positive, got 0"),
     ("ray_num_envs", ["collector=ray", "num_envs=3"],
      r"num_envs=3 must be a multiple of num_collectors \* num_workers_per_collector = 2"),
     ("ray_resettable", ["collector=ray", "resettable=true", "num_workers_per_collector=2", "num_envs=8"],
@@ -106,7 +108,7 @@ def test_a_zero_divisor_is_reported_as_not_positive(overrides):
 
 def _error_sites(func) -> list[int]:
     """Line numbers (in config.py) of the errors a function raises: every
-    ``errs.append(...)`` and every ``raise`` but the two that only relay others
+    ``errs.append(...)`` and every ``raise`` but those that only relay others
     (validate's ``raise ValueError("bad config: " + "; ".join(errs))`` and
     parse_overrides' re-raise in its ``except`` clause)."""
     lines, start = inspect.getsourcelines(func)

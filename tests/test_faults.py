@@ -53,7 +53,7 @@ def test_kill_9_then_resume_continues_without_duplicate_steps(tmp_path):
     proc = _start(tmp_path, total)
     _wait_for_checkpoint(proc, tmp_path / "checkpoint.pt")
     proc.kill()  # SIGKILL: no handler runs
-    proc.wait()
+    proc.communicate()  # waits, and closes its pipes
     saved = load_checkpoint(tmp_path / "checkpoint.pt")["counters"]["frames"]
     assert 0 < saved < total
     _resume_and_finish(tmp_path, total)

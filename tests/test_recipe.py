@@ -36,6 +36,9 @@ def _run(tmp_path, *args):
 def test_recipe_runs_on_every_env(env, tmp_path):
     out = _run(tmp_path, f"env={env}", "total_frames=128")
     assert (out / "checkpoint.pt").is_file() and (out / "curves.png").is_file()
+    family = task_spec(env).family
+    picture = {"minigrid": "maps.png", "robotics": "coverage.png"}.get(family, "maps.png" if env == "montezuma" else None)
+    assert sorted(p.name for p in out.glob("*.png")) == sorted(["curves.png", *([picture] if picture else [])])
     returns = (out / "csv" / "scalars" / "novelty" / "L_G_mean.csv").read_text().splitlines()
     assert len(returns) == 2  # two batches of 64 frames
     assert json.loads((out / "config.json").read_text())["env"] == env
@@ -57,15 +60,29 @@ def test_plain_ppo_and_resume_continue_the_curves(tmp_path):
         _run(tmp_path, "env=fetch_pick_and_place", "novelty=none", "total_frames=256", f"resume={out / 'checkpoint.pt'}")
 
 
-def test_plot_curves_script_draws_several_runs(tmp_path):
+def test_plot_curves_script_draws_the_exploration_curves_of_several_runs(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    from torchrl_adventurer.plotting import read_scalar
+
     a = _run(tmp_path / "a", "env=fetch_pick_and_place", "total_frames=128", "seed=0")
     b = _run(tmp_path / "b", "env=fetch_pick_and_place", "total_frames=128", "seed=1")
     spec = importlib.util.spec_from_file_location("plot_curves", ROOT / "recipes" / "plot_curves.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    png = tmp_path / "curves.png"
-    mod.main([str(a), str(b), "--out", str(png), "--metrics", "time/sps", "novelty/mean"])
-    assert png.stat().st_size > 10_000
+    figures, savefig = [], matplotlib.figure.Figure.savefig
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda self, *x, **k: figures.append(self) or savefig(self, *x, **k))
+    (a / "coverage.png").unlink()
+    mod.main([str(a), str(b), "--out", str(tmp_path / "curves.png"), "--pictures"])
+    curves = figures[0]
+    titles = [ax.get_title() for ax in curves.axes if ax.get_visible()]
+    # the task's exploration metrics, then the intrinsic stream's diagnostics, each only where logged
+    assert titles[:3] == ["train/object_moved_rate", "train/object_cells", "train/success_rate"] and "eval/success" not in titles
+    assert {"train/entropy", "novelty/mean", "novelty/intrinsic_reward_mean", "novelty/intrinsic_reward_std", "novelty/familiarity_drop"} <= set(titles)
+    (line,) = curves.axes[titles.index("novelty/mean")].get_lines()  # both seeds are one arm: their mean
+    mean = (read_scalar(a, "novelty/mean")[:, 1] + read_scalar(b, "novelty/mean")[:, 1]) / 2
+    assert line.get_ydata()[[0, -1]] == pytest.approx(mean[[0, -1]])
+    assert (a / "coverage.png").is_file() and len(figures) == 5  # --pictures redrew each run's curves and coverage from its checkpoint
 
 
 def test_multi_collector_recipe_runs(tmp_path):

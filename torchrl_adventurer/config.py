@@ -176,8 +176,10 @@ class PPOConfig:
             errs.append(f"novelty_fraction must lie in (0, 1], got {self.novelty_fraction}")
         if self.novelty_lr is not None and not self.novelty_lr > 0:
             errs.append(f"novelty_lr must be positive, or none (the estimator's defaults), got {self.novelty_lr}")
-        if self.beta < 0 or self.lr <= 0:
-            errs.append("beta must be >= 0 and lr > 0")
+        if not self.beta >= 0:
+            errs.append(f"beta must be >= 0, got {self.beta}")
+        if not self.lr > 0:
+            errs.append(f"lr must be positive, got {self.lr}")
         if self.max_episode_steps is not None and self.max_episode_steps <= 0:
             errs.append(f"max_episode_steps must be positive or none (the env's default), got {self.max_episode_steps}")
         if self.layout_seed is not None and self.layout_seed < 0:
@@ -190,8 +192,10 @@ class PPOConfig:
             errs.append("policy=random trains nothing: set novelty=none (and resettable=false)")
         if self.resettable and self.novelty == "none":
             errs.append("resettable=true needs a novelty estimator (novelty=none has no novelty to rank states by)")
-        if self.eval_every < 0 or self.eval_max_steps <= 0:
-            errs.append("eval_every must be >= 0 and eval_max_steps > 0")
+        if self.eval_every < 0:
+            errs.append(f"eval_every must be >= 0 (0: no evaluation), got {self.eval_every}")
+        if self.eval_max_steps <= 0:
+            errs.append(f"eval_max_steps must be positive, got {self.eval_max_steps}")
         ray_workers = self.num_collectors * self.num_workers_per_collector
         if self.collector == "ray" and self.num_envs % ray_workers:
             errs.append(f"num_envs={self.num_envs} must be a multiple of num_collectors * num_workers_per_collector = {ray_workers}")
