@@ -30,6 +30,19 @@ _Y_TOP = 316
 _START_ROOM = 1
 
 
+def _save(fig, out_png: str | Path, title: str = "", *, dpi: int = 100) -> Path:
+    """Title, write and close a figure."""
+    import matplotlib.pyplot as plt
+
+    if title:
+        fig.suptitle(title)
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=dpi)
+    plt.close(fig)
+    return out_png
+
+
 def rank_correlation(a, b) -> float:
     """Spearman's rank correlation of two equally long sequences (ties by
     order; NaN for fewer than 3 values): how closely novelty falls as the
@@ -126,15 +139,11 @@ def plot_minigrid_maps(task: str, visits: dict[tuple[int, int], int], out_png: s
     for ax in axes:
         ax.set_xticks([]), ax.set_yticks([])
         ax.set_xlim(box[0], box[1]), ax.set_ylim(box[2], box[3])
+    env.close()
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=100)
-    plt.close(fig)
-    env.close()
-    return out_png
+    fig.tight_layout()  # after the title, which it makes room for
+    return _save(fig, out_png)
 
 
 def _montezuma_start(seed: int = 0):
@@ -269,14 +278,8 @@ def plot_montezuma_maps(visits: dict[tuple[int, int, int], int], out_png: str | 
     for ax in axes[0, 1:]:
         ax.set_xlim(0, 160), ax.set_ylim(room_h, 0)
         ax.set_xticks([]), ax.set_yticks([])
-    if title:
-        fig.suptitle(title)
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
     env.close()
-    return out_png
+    return _save(fig, out_png, title, dpi=110)
 
 
 def plot_fetch_coverage(object_cells: dict[tuple[int, int, int], int], gripper_cells: dict[tuple[int, int, int], int], out_png: str | Path,
@@ -316,10 +319,4 @@ def plot_fetch_coverage(object_cells: dict[tuple[int, int, int], int], gripper_c
             ax.set_title(f"{name}, {view}: {len(counts)} cubes of 2 cm" if counts else f"{name}: not tracked on this task")
             ax.grid(alpha=0.3)
     fig.colorbar(im, ax=axes, fraction=0.03, pad=0.02, label="steps in the cube (summed over the hidden axis)")
-    if title:
-        fig.suptitle(title)
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=100)
-    plt.close(fig)
-    return out_png
+    return _save(fig, out_png, title)
