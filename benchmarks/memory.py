@@ -17,6 +17,7 @@ there.
 
     python benchmarks/memory.py --frames 262144 --json results/memory.json
     python benchmarks/memory.py --frames 16384 --every 1 --json /tmp/memory.json   # a quick look
+    python benchmarks/memory.py --summarise results/memory.json --json results/memory.json
 """
 
 from __future__ import annotations
@@ -95,17 +96,29 @@ def measure(args: argparse.Namespace) -> dict:
         recipe.main([f"env={args.env}", "novelty=bigan", "resettable=true", f"total_frames={args.frames}", f"output_dir={tmp}",
                      "progress=false", "eval_every=0", f"seed={args.seed}", *args.overrides])
 
+    return summarise({"env": args.env, "frames": args.frames, "settle_frames": args.settle, "samples": samples})
+
+
+def summarise(report: dict) -> dict:
+    """Growth per 100k frames of each sampled size after ``settle_frames`` (a
+    least-squares slope), and whether RSS and peak RSS stay within 5 % of
+    their values there. RSS swings by a batch's worth of tensors as the
+    allocator takes and returns them; the peak only grows when something
+    does."""
+    report = {k: report[k] for k in ("env", "frames", "settle_frames", "samples")}
+    samples, settle = report["samples"], report["settle_frames"]
     frames = np.array([s["frames"] for s in samples], dtype=float)
-    late = frames > args.settle
-    report = {"env": args.env, "frames": args.frames, "settle_frames": args.settle, "samples": samples}
+    late = frames > settle
     if late.sum() >= 2:
-        base = samples[int(np.argmax(late))]
-        growth = {k: _slope_per_100k(frames[late], np.array([s[k] for s in samples])[late])
-                  for k in ("rss_mb", "peak_rss_mb", "cells_mb", "memory_mb", "logger_mb")}
-        last = samples[-1]
-        report.update(growth_mb_per_100k_frames=growth, rss_at_settle_mb=base["rss_mb"], rss_last_mb=last["rss_mb"],
-                      rss_change=(last["rss_mb"] - base["rss_mb"]) / base["rss_mb"],
-                      rss_flat_within_5pct=bool(max(abs(s["rss_mb"] - base["rss_mb"]) for s in np.array(samples)[late]) <= 0.05 * base["rss_mb"]))
+        keys = ("rss_mb", "peak_rss_mb", "cells_mb", "memory_mb", "logger_mb")
+        values = {k: np.array([s[k] for s in samples])[late] for k in keys}
+        report["growth_mb_per_100k_frames"] = {k: _slope_per_100k(frames[late], v) for k, v in values.items()}
+        for k in ("rss_mb", "peak_rss_mb"):
+            base = values[k][0]
+            report[f"{k}_after_settle"] = {"first": float(base), "min": float(values[k].min()), "max": float(values[k].max()),
+                                           "last": float(values[k][-1]),
+                                           "within_5pct": bool(np.abs(values[k] - base).max() <= 0.05 * base)}
+    return report
     return report
 
 
@@ -118,8 +131,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path)
     p.add_argument("overrides", nargs="*", help="more recipe key=value overrides")
+    p.add_argument("--summarise", type=Path, help="summarise a saved --json report again instead of running")
     args = p.parse_args(argv)
-    report = measure(args)
+    report = summarise(json.loads(args.summarise.read_text())) if args.summarise else measure(args)
     summary = {k: v for k, v in report.items() if k != "samples"}
     print(json.dumps(summary, indent=2))
     if args.json:
