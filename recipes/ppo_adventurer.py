@@ -26,7 +26,7 @@ from torchrl_adventurer.collection import (evaluate_policy, make_collector, make
 from torchrl_adventurer.config import parse_cli, parse_overrides
 from torchrl_adventurer.envs import IntrinsicReturnNorm, IntrinsicRewardNorm, replace_nonfinite_novelty
 from torchrl_adventurer.envs.factory import make_env, make_single_env, task_spec
-from torchrl_adventurer.metrics import ExplorationMetrics, Familiarity, advantage_logs, intrinsic_logs, ProgressPostfix
+from torchrl_adventurer.metrics import ExplorationMetrics, Familiarity, ProgressPostfix, advantage_logs, intrinsic_logs
 from torchrl_adventurer.models import make_models
 from torchrl_adventurer.novelty import NoveltyTrainer
 from torchrl_adventurer.objectives import DualGAE, ppo_update

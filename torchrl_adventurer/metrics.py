@@ -178,7 +178,8 @@ class ExplorationMetrics:
     def state_dict(self) -> dict:
         return {
             "rooms": sorted(self.rooms), "cells": [list(c) for c in sorted(self.cells)], "binned": _counted(self.binned),
-            "object_cells": _counted(self.object_cells), "gripper_cells": _counted(self.gripper_cells), "key_pickups": self.key_pickups, "doors_opened": self.doors_opened,
+            "object_cells": _counted(self.object_cells), "gripper_cells": _counted(self.gripper_cells),
+            "key_pickups": self.key_pickups, "doors_opened": self.doors_opened,
             "visits": [[x, y, n] for (x, y), n in sorted(self.visits.items())],
         }
 
