@@ -5,7 +5,7 @@ checkout), runs the tests that should catch it there, and records whether
 they failed, and which. The README's table of mutations comes from
 
     python benchmarks/mutations.py --json results/mutations.json
-    python benchmarks/mutations.py --only 0 4     # some of them, by index
+    python benchmarks/mutations.py --only 0 4 --json results/mutations.json   # rerun some (by index), update their rows
 
 A mutation whose line is not found exactly once is an error: the table must
 follow the code.
@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -59,7 +60,7 @@ MUTATIONS = [
 ]
 
 
-def run(indices: list[int] | None = None) -> list[dict]:
+def run(indices: list[int] | None = None, timeout: float = 900.0) -> list[dict]:
     tree = Path(tempfile.mkdtemp(prefix="mutations_")) / "tree"
     subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "-f", "--detach", "-q", str(tree), "HEAD"], check=True)
     results = []
@@ -74,11 +75,18 @@ def run(indices: list[int] | None = None) -> list[dict]:
                 raise ValueError(f"mutation {i} ({what}): its line is in {path} {text.count(line)} times, not once: update MUTATIONS")
             f.write_text(text.replace(line, new))
             env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(tree)}
-            r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests.split()], cwd=tree, env=env,
-                               capture_output=True, text=True)
-            failed = [ln.split(" - ")[0].removeprefix("FAILED ").removeprefix("ERROR ") for ln in r.stdout.splitlines()
-                      if ln.startswith(("FAILED", "ERROR"))]
-            results.append({"mutation": what, "file": path, "tests": tests, "killed": r.returncode != 0, "by": failed})
+            proc = subprocess.Popen([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests.split()], cwd=tree, env=env,
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+            try:
+                out, _ = proc.communicate(timeout=timeout)
+                failed = [ln.split(" - ")[0].removeprefix("FAILED ").removeprefix("ERROR ") for ln in out.splitlines()
+                          if ln.startswith(("FAILED", "ERROR"))]
+                killed = proc.returncode != 0
+            except subprocess.TimeoutExpired:  # a hang is caught too: CI would time out
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.communicate()
+                failed, killed = [f"{tests}: still running after {timeout:.0f} s (hung)"], True
+            results.append({"mutation": what, "file": path, "tests": tests, "killed": killed, "by": failed})
             print(json.dumps(results[-1]), flush=True)
     finally:
         subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)
@@ -88,9 +96,14 @@ def run(indices: list[int] | None = None) -> list[dict]:
 def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--only", type=int, nargs="+", help="indices into MUTATIONS")
-    p.add_argument("--json", type=Path)
+    p.add_argument("--timeout", type=float, default=900.0, help="seconds before a mutation's tests count as hung")
+    p.add_argument("--json", type=Path, help="write the results; with --only, replace those mutations' rows in it")
     args = p.parse_args(argv)
-    results = run(args.only)
+    results = run(args.only, args.timeout)
+    if args.json and args.only and args.json.is_file():
+        fresh = {r["mutation"]: r for r in results}
+        old = json.loads(args.json.read_text())
+        results = [fresh.pop(r["mutation"], r) for r in old] + list(fresh.values())
     survived = [r["mutation"] for r in results if not r["killed"]]
     print(f"{len(results) - len(survived)} of {len(results)} mutations killed" + (f"; survived: {survived}" if survived else ""))
     if args.json:
