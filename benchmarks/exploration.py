@@ -193,12 +193,13 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(args.out or root / f"{args.env}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))
-    from torchrl_adventurer.plotting import plot_runs
+    from torchrl_adventurer.plotting import plot_runs, read_scalar
     from torchrl_adventurer.metrics import DIAGNOSTICS
 
     runs = [r for m in METHODS for r in _runs_at(root, args.tag or args.env, m, args.at_frames)[0]]
-    if runs:
-        plot_runs(runs, out.with_suffix(".png"), metrics=(*final_metrics(args.env), *DIAGNOSTICS), max_frames=args.at_frames)
+    shown = [m for m in (*final_metrics(args.env), *DIAGNOSTICS) if any(len(read_scalar(r, m, args.at_frames)) for r in runs)]
+    if shown:  # no empty panels (eval/success of runs with eval_every=0)
+        plot_runs(runs, out.with_suffix(".png"), metrics=tuple(shown), max_frames=args.at_frames)
     names = final_metrics(args.env)
     lines = ["| method | seeds | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for method, r in res.items():
