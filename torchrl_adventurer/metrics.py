@@ -47,16 +47,16 @@ class ProgressPostfix:
     {'ret': '0', 'rooms': '2', 'cells': '60', 'sps': '498'}
     """
 
-    #: (log key, label, format), in the order shown; Montezuma's binned cells win over its 1-pixel ones
+    #: (log key, label, format), in the order shown; Montezuma's binned cells come after its 1-pixel ones, and overwrite them
     SHOWN = (("train/episode_return", "ret", "{:.3g}"), ("train/success_rate", "success", "{:.2f}"), ("train/rooms_visited", "rooms", "{:.0f}"),
-             ("train/binned_cells", "cells", "{:.0f}"), ("train/cells_visited", "cells", "{:.0f}"), ("time/sps", "sps", "{:.0f}"))
+             ("train/cells_visited", "cells", "{:.0f}"), ("train/binned_cells", "cells", "{:.0f}"), ("time/sps", "sps", "{:.0f}"))
 
     def __init__(self):
         self.last: dict[str, str] = {}
 
     def __call__(self, logs: dict[str, float]) -> dict[str, str]:
         for key, label, fmt in self.SHOWN:
-            if key in logs and not (label == "cells" and key == "train/cells_visited" and "train/binned_cells" in logs):
+            if key in logs:
                 self.last[label] = fmt.format(int(logs[key]) if label == "sps" else logs[key])
         return dict(self.last)
 
