@@ -1,5 +1,7 @@
 """MiniGrid tasks: pixels, fixed and procedural layouts, snapshots, TorchRL specs."""
 
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -7,7 +9,7 @@ from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_adventurer.envs.factory import make_env, make_single_env, task_spec
-from torchrl_adventurer.envs.minigrid import make_minigrid_gym
+from torchrl_adventurer.envs.minigrid import MiniGridPixels, egocentric_image, make_minigrid_gym
 from torchrl_adventurer.envs.snapshot import restore, snapshot
 
 
@@ -23,6 +25,50 @@ def test_pixels_equal_minigrids_own_pov_render(task):
         obs, _, terminated, truncated, _ = env.step(int(rng.integers(7)))
         if terminated or truncated:
             obs, _ = env.reset()
+
+
+@pytest.mark.parametrize("task", ["multiroom", "doorkey8", "doorkey16", "keycorridor_s3r3", "obstructedmaze_1dl"])
+def test_egocentric_image_equals_minigrids_own_view(task):
+    """The fast view MiniGridPixels installs is MiniGrid's gen_obs image, cell for cell:
+    on random walks over new layouts, carrying objects, with doors opened, and with
+    see_through_walls."""
+    from minigrid.minigrid_env import MiniGridEnv
+
+    env = make_minigrid_gym(task, layout_seed=None, seed=0)
+    env.reset()
+    u = env.unwrapped
+    assert "gen_obs" in vars(u)  # installed on the instance: the env's step and reset use it
+    rng = np.random.default_rng(0)
+    carried = opened = 0
+    for t in range(2000):
+        u.see_through_walls = t % 4 == 0
+        assert np.array_equal(egocentric_image(u), MiniGridEnv.gen_obs(u)["image"]), f"step {t}"
+        _, _, terminated, truncated, _ = env.step(int(rng.integers(7)))
+        carried += u.carrying is not None
+        opened += any(c is not None and c.type == "door" and c.is_open for c in u.grid.grid)
+        if terminated or truncated:
+            env.reset()
+    # what these seeded walks reach (measured): between them, doors opened and objects carried
+    reached = {"multiroom": (True, False), "doorkey8": (True, True), "doorkey16": (False, False),
+               "keycorridor_s3r3": (True, False), "obstructedmaze_1dl": (False, True)}
+    assert (opened > 0, carried > 0) == reached[task]
+    again = pickle.loads(pickle.dumps(env)).unwrapped  # the env still pickles
+    assert np.array_equal(again.gen_obs()["image"], MiniGridEnv.gen_obs(u)["image"])
+
+
+def test_an_env_that_makes_its_own_view_keeps_it():
+    from minigrid.envs import EmptyEnv
+
+    class Blind(EmptyEnv):
+        def gen_obs(self):
+            obs = super().gen_obs()
+            return {**obs, "image": np.zeros_like(obs["image"])}
+
+    env = MiniGridPixels(Blind(size=5))
+    obs, _ = env.reset()
+    assert "gen_obs" not in vars(env.unwrapped) and not obs["pixels"].any()
+    with pytest.raises(ValueError, match="expected below 16"):
+        env._obs(np.full((7, 7, 3), 16, np.uint8))
 
 
 def _layout(env):

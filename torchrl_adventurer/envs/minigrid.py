@@ -13,12 +13,14 @@ one is reported beside it.
 from __future__ import annotations
 
 
+import functools
+
 import gymnasium as gym
 import numpy as np
 
 from .snapshot import minigrid_state, set_minigrid_state
 
-__all__ = ["MINIGRID_TASKS", "MiniGridPixels", "make_minigrid_gym"]
+__all__ = ["MINIGRID_TASKS", "MiniGridPixels", "egocentric_image", "make_minigrid_gym"]
 
 MINIGRID_TASKS = {
     "multiroom": "MiniGrid-MultiRoom-N4-S5-v1",
@@ -27,6 +29,63 @@ MINIGRID_TASKS = {
     "obstructedmaze_1dl": "MiniGrid-ObstructedMaze-1Dl-v0",
     "doorkey8": "MiniGrid-DoorKey-8x8-v0",
 }
+
+
+@functools.cache
+def _constants() -> dict:
+    from minigrid.core.constants import OBJECT_TO_IDX
+    from minigrid.core.world_object import Wall
+
+    return {"outside": Wall(), "empty": (OBJECT_TO_IDX["empty"], 0, 0)}
+
+
+def egocentric_image(u) -> np.ndarray:
+    """``u.gen_obs()["image"]`` of a ``MiniGridEnv`` ``u``, computed on lists.
+
+    MiniGrid builds its egocentric view from ``Grid`` objects: a sliced copy
+    of the grid, one rotated copy per quarter turn, the occlusion pass and the
+    encoding, each a loop of ``Grid.get`` / ``Grid.set`` calls. That was over
+    half of a MultiRoom step here (about 7,900 views/s against 4,300 steps/s,
+    measured under load). This is the same computation cell for cell on
+    nested lists (``Grid.slice`` with walls outside the grid,
+    ``Grid.rotate_left`` ``agent_dir + 1`` times, ``Grid.process_vis``, the
+    carried object at the agent's cell, ``Grid.encode``): 2.8x faster, and
+    equal to MiniGrid's own on random walks of every task here
+    (``tests/envs/test_minigrid.py``; minigrid is pinned with the adapter's
+    versions, ``envs.snapshot.WRITTEN_FOR``).
+    """
+    n = u.agent_view_size
+    top_x, top_y, _, _ = u.get_view_exts()
+    grid = u.grid
+    w, h, cells = grid.width, grid.height, grid.grid
+    outside = _constants()["outside"]
+    # view[i][j]: column i, row j of the slice, as Grid.slice lays it out
+    view = [[cells[y * w + x] if 0 <= x < w and 0 <= y < h else outside for y in range(top_y, top_y + n)]
+            for x in range(top_x, top_x + n)]
+    for _ in range((u.agent_dir + 1) % 4):  # Grid.rotate_left: new[a][b] = old[n - 1 - b][a]
+        view = [[view[n - 1 - b][a] for b in range(n)] for a in range(n)]
+    ax, ay = n // 2, n - 1
+    if u.see_through_walls:
+        mask = [[True] * n for _ in range(n)]
+    else:  # Grid.process_vis: light spreads row by row from the agent, stopped by opaque cells
+        mask = [[False] * n for _ in range(n)]
+        mask[ax][ay] = True
+        order = [(i, 1) for i in range(n - 1)] + [(i, -1) for i in range(n - 1, 0, -1)]
+        for j in range(n - 1, -1, -1):
+            for i, step in order:
+                if not mask[i][j]:
+                    continue
+                c = view[i][j]
+                if c is not None and not c.see_behind():
+                    continue
+                mask[i + step][j] = True  # rightwards across the row, then leftwards
+                if j > 0:
+                    mask[i + step][j - 1] = True
+                    mask[i][j - 1] = True
+    view[ax][ay] = u.carrying if u.carrying else None
+    empty, unseen = _constants()["empty"], (0, 0, 0)
+    return np.array([[(empty if c is None else c.encode()) if m else unseen for c, m in zip(col, mcol)]
+                     for col, mcol in zip(view, mask)], np.uint8)
 
 
 class MiniGridPixels(gym.Wrapper):
@@ -67,7 +126,10 @@ class MiniGridPixels(gym.Wrapper):
         self._index: dict[tuple, int] = {}
         self._tiles: list[np.ndarray] = []
         self._table = np.zeros((0, self.tile, self.tile, 3), np.uint8)
+        # tile index of each cell code (type << 8 | colour << 4 | state), -1 until rendered; row 1: the agent's cell
+        self._lut = np.full((2, 1 << 12), -1, np.int64)
         u = env.unwrapped
+        _use_egocentric_image(u)
         side = u.agent_view_size * self.tile
         self.observation_space = gym.spaces.Dict({
             "pixels": gym.spaces.Box(0, 255, (3, side, side), np.uint8),
@@ -96,12 +158,17 @@ class MiniGridPixels(gym.Wrapper):
     def _obs(self, image: np.ndarray) -> dict:
         u = self.env.unwrapped
         view = u.agent_view_size
-        codes = (image[..., 0].astype(np.int64) << 16) | (image[..., 1].astype(np.int64) << 8) | image[..., 2]  # [x, y]
-        uniq, inverse = np.unique(codes, return_inverse=True)
-        lut = np.array([self._tile((int(c) >> 16, (int(c) >> 8) & 255, int(c) & 255), False) for c in uniq])
-        idx = lut[inverse.reshape(codes.shape)]
+        if image.max() >= 16:
+            raise ValueError(f"MiniGrid cell encodings are expected below 16 (type, colour, state), got {image.reshape(-1, 3).max(0).tolist()}")
+        codes = (image[..., 0].astype(np.int64) << 8) | (image[..., 1].astype(np.int64) << 4) | image[..., 2]  # [x, y]
         ax, ay = view // 2, view - 1  # the agent, drawn facing up at the bottom centre
-        idx[ax, ay] = self._tile(tuple(int(v) for v in image[ax, ay]), True)
+        agent = np.zeros(codes.shape, np.int64)
+        agent[ax, ay] = 1
+        idx = self._lut[agent, codes]
+        if (idx < 0).any():
+            for a, c in {(int(a), int(c)) for a, c in zip(agent[idx < 0], codes[idx < 0])}:
+                self._lut[a, c] = self._tile((c >> 8, (c >> 4) & 15, c & 15), bool(a))
+            idx = self._lut[agent, codes]
         tiles = self._table[idx.T]  # [y, x, t, t, 3]
         frame = tiles.transpose(4, 0, 2, 1, 3).reshape(3, view * self.tile, view * self.tile)
         px, py = (int(v) for v in u.agent_pos)
@@ -150,6 +217,32 @@ class MiniGridPixels(gym.Wrapper):
             raise ValueError(f"snapshot of {state.get('env_id')!r} cannot be restored into {self._env_id()!r}")
         set_minigrid_state(self.env.unwrapped, state, new_episode=new_episode)
         return self.observe()
+
+
+def _use_egocentric_image(u) -> None:
+    """Let a ``MiniGridEnv`` compute its observations with :func:`egocentric_image`
+    (its ``step`` and ``reset`` call ``gen_obs``). Envs whose class changes how the
+    view is made keep their own ``gen_obs``."""
+    from minigrid.minigrid_env import MiniGridEnv
+
+    if not isinstance(u, MiniGridEnv):
+        return
+    cls = type(u)
+    if any(getattr(cls, name) is not getattr(MiniGridEnv, name) for name in ("gen_obs", "gen_obs_grid", "get_view_exts")):
+        return
+    u.gen_obs = _GenObs(u)
+
+
+class _GenObs:
+    """``MiniGridEnv.gen_obs`` with its image from :func:`egocentric_image`
+    (an object rather than a bound method, so that the env still pickles)."""
+
+    def __init__(self, u):
+        self.u = u
+
+    def __call__(self) -> dict:
+        u = self.u
+        return {"image": egocentric_image(u), "direction": u.agent_dir, "mission": u.mission}
 
 
 def make_minigrid_gym(task: str, *, tile: int = 4, layout_seed: int | None = 1, max_episode_steps: int | None = None, seed: int | None = None) -> MiniGridPixels:
