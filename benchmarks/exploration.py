@@ -26,6 +26,16 @@ there, so a grid can be spread over machines whose ``runs/`` is not kept.
 export folder to aggregate a grid run in several sessions:
 
     python benchmarks/exploration.py aggregate --env multiroom --root results/exploration/runs --out results/exploration/minigrid_multiroom.json
+
+``evaluate`` plays each finished run's final policy (sampled, as in training)
+from the env's own starts, ``--episodes-per-env`` episodes in each of
+``--eval-envs`` envs, and logs ``eval/start_success`` and
+``eval/start_episode_length`` into the run (and its exported copy), where
+``aggregate`` reads them. Training success is not comparable across arms
+once the resettable premise starts episodes from the memory's states; this
+is:
+
+    python benchmarks/exploration.py evaluate --env multiroom --root runs/grid --frames 1000000
 """
 
 from __future__ import annotations
@@ -111,6 +121,104 @@ def run_one(root: Path, env: str, method: str, seed: int, frames: int, extra: li
     return "ran"
 
 
+#: what ``evaluate`` logs: the final policy from the env's own starts
+START_EVAL = ("eval/start_success", "eval/start_episode_length")
+
+
+def first_episodes(done: torch.Tensor, success: torch.Tensor, per_env: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Success and length of the first ``per_env`` episodes of each env.
+
+    ``done`` and ``success`` are ``[num_envs, steps]`` (the ``next`` done flag
+    and ``is_success``, the collector's env-major batch order). Taking each env's
+    first episodes, not all those that ended, keeps short (successful)
+    episodes from being counted more often than long ones. Returns two
+    ``[num_envs, per_env]`` tensors."""
+    done, success = done.bool(), success.bool()
+    out_s, out_len = [], []
+    for d, s in zip(done, success):
+        ends = d.nonzero().flatten()[:per_env]
+        if len(ends) < per_env:
+            raise ValueError(f"an env ended {len(ends)} episodes, fewer than the {per_env} asked for: roll out longer")
+        starts = torch.cat([ends.new_zeros(1), ends[:-1] + 1])
+        out_s.append(s[ends])
+        out_len.append(ends - starts + 1)
+    return torch.stack(out_s), torch.stack(out_len)
+
+
+def evaluate_from_start(run: Path, *, episodes_per_env: int = 8, num_envs: int = 16, seed: int = 20_000,
+                        max_frames: int = 2_000_000) -> dict:
+    """The final policy of ``run`` (its checkpoint), sampled as in training, over
+    ``episodes_per_env`` episodes in each of ``num_envs`` envs that start where
+    the env starts (no resettable memory); the random arm plays uniformly."""
+    from torchrl.collectors import Collector
+
+    from torchrl_adventurer.checkpoint import load_checkpoint
+    from torchrl_adventurer.envs.factory import make_env, task_spec
+    from torchrl_adventurer.models import make_models
+
+    cfg = json.loads((run / "config.json").read_text())
+    kwargs = dict(sticky_prob=cfg.get("sticky_prob", 0.25), layout_seed=cfg.get("layout_seed", 1),
+                  max_episode_steps=cfg.get("max_episode_steps") or None)
+    env = make_env(cfg["env"], num_envs=num_envs, seed=seed + int(cfg.get("seed", 0)), vector=True, **kwargs)
+    policy = None
+    if cfg.get("policy", "ppo") != "random":
+        task = task_spec(cfg["env"])
+        policy = make_models(env.observation_spec, env.action_spec, image_key=task.obs_key if task.image else None).actor
+        saved = load_checkpoint(run / "checkpoint.pt")
+        policy.load_state_dict(saved.get("parts", saved)["actor"])  # (top level: before the Checkpointer)
+    torch.manual_seed(seed + int(cfg.get("seed", 0)))
+    per_batch = num_envs * 128
+    collector = Collector(env, policy, frames_per_batch=per_batch, total_frames=-(-max_frames // per_batch) * per_batch,
+                          auto_register_policy_transforms=False)
+    done, success = [], []
+    try:
+        for batch in collector:  # [num_envs, 128]
+            done.append(batch["next", "done"].squeeze(-1))
+            success.append(batch["next", "is_success"].squeeze(-1) if ("next", "is_success") in batch.keys(True) else torch.zeros_like(done[-1]))
+            if (torch.cat(done, 1).sum(1) >= episodes_per_env).all():
+                break
+        else:
+            raise ValueError(f"{run}: not every env ended {episodes_per_env} episodes in {max_frames} frames")
+    finally:
+        collector.shutdown()
+    s, length = first_episodes(torch.cat(done, 1), torch.cat(success, 1), episodes_per_env)
+    return {"eval/start_success": float(s.float().mean()), "eval/start_episode_length": float(length.float().mean()),
+            "episodes": int(s.numel())}
+
+
+def log_start_eval(run: Path, result: dict, frames: int) -> None:
+    """Write :func:`evaluate_from_start`'s result as one CSV row at ``frames``
+    (where ``aggregate`` and ``read_scalar`` read it)."""
+    for metric in START_EVAL:
+        f = run / "csv" / "scalars" / f"{metric}.csv"
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_text(f"{frames},{result[metric]}\n")
+
+
+def evaluate_runs(root: Path, export: Path | None, folder: str, methods: list[str], frames: int, **kw) -> dict:
+    """:func:`evaluate_from_start` on every run under ``root/folder`` whose
+    checkpoint has ``frames`` frames or more, logged into the run and, where
+    it was exported, into its copy under ``export``."""
+    from torchrl_adventurer.checkpoint import load_checkpoint
+
+    out = {}
+    for method in methods:
+        for run in sorted((root / folder / method).glob("seed*")):
+            if not (run / "checkpoint.pt").is_file():
+                continue
+            saved = load_checkpoint(run / "checkpoint.pt")
+            done = int(saved["counters"]["frames"] if "counters" in saved else saved["frames"])
+            if done < frames:
+                continue
+            result = evaluate_from_start(run, **kw)
+            for dest in (run, None if export is None else export / folder / method / run.name):
+                if dest is not None and dest.is_dir():
+                    log_start_eval(dest, result, done)
+            out[f"{method}/{run.name}"] = result
+            print(f"{method}/{run.name}: {json.dumps(result)}", flush=True)
+    return out
+
+
 def _final(run: Path, metric: str, at: int | None = None) -> float | None:
     from torchrl_adventurer.plotting import read_scalar
 
@@ -150,7 +258,7 @@ def aggregate(root: Path, env: str, at: int | None = None, folder: str | None = 
         res[method] = {"seeds": len(runs), "frames": min(runs.values(), default=0) if at is None else at}
         if incomplete:
             res[method]["incomplete"] = incomplete
-        for metric in final_metrics(env):
+        for metric in (*final_metrics(env), *START_EVAL):
             vals = [v for v in (_final(r, metric, at) for r in runs) if v is not None]
             if not vals:
                 continue
@@ -161,7 +269,7 @@ def aggregate(root: Path, env: str, at: int | None = None, folder: str | None = 
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("command", choices=["run", "aggregate"])
+    p.add_argument("command", choices=["run", "aggregate", "evaluate"])
     p.add_argument("--env", default="montezuma")
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -174,6 +282,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--tag", default=None, help="the runs' folder under --root / --export instead of the env's name "
                    "(e.g. multiroom_procedural for layout_seed=none, so its runs stay apart from the fixed layout's)")
     p.add_argument("--intrinsic-norm", default="rnd", choices=["rnd", "eq5"], help="the one intrinsic-reward normaliser of every arm with an estimator")
+    p.add_argument("--episodes-per-env", type=int, default=8, help="evaluate: episodes in each env")
+    p.add_argument("--eval-envs", type=int, default=16, help="evaluate: envs")
     p.add_argument("extra", nargs="*", help="more recipe key=value overrides")
     args = p.parse_intermixed_args(argv)  # recipe overrides may come before or after the options
     if args.at_frames is not None and args.at_frames <= 0:
@@ -189,6 +299,9 @@ def main(argv: list[str] | None = None) -> dict:
                   for m in args.methods for s in args.seeds}
         print(json.dumps(status))
         return status
+    if args.command == "evaluate":
+        return evaluate_runs(root, Path(args.export) if args.export else None, args.tag or args.env, args.methods, args.frames,
+                             episodes_per_env=args.episodes_per_env, num_envs=args.eval_envs)
     res = aggregate(root, args.env, args.at_frames, args.tag)
     out = Path(args.out or root / f"{args.env}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -200,7 +313,7 @@ def main(argv: list[str] | None = None) -> dict:
     shown = [m for m in (*final_metrics(args.env), *DIAGNOSTICS) if any(len(read_scalar(r, m, args.at_frames)) for r in runs)]
     if shown:  # no empty panels (eval/success of runs with eval_every=0)
         plot_runs(runs, out.with_suffix(".png"), metrics=tuple(shown), max_frames=args.at_frames)
-    names = final_metrics(args.env)
+    names = (*final_metrics(args.env), *(m for m in START_EVAL if any(m in r for r in res.values())))
     lines = ["| method | seeds | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for method, r in res.items():
         cells = [f"{r[m]['iqm']:.2f} [{r[m]['ci_low']:.2f}, {r[m]['ci_high']:.2f}]" if m in r else "-" for m in names]

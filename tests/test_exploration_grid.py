@@ -80,6 +80,7 @@ def test_every_arm_runs_on_minigrid_and_aggregates(tmp_path, capsys, monkeypatch
     assert f"| ppo | 1 | {res['ppo']['train/success_rate']['iqm']:.2f} [" in table and f"{cells['iqm']:.2f} [{cells['ci_low']:.2f}, {cells['ci_high']:.2f}]" in table
     assert json.loads(out.read_text()) == res
 
+
     # the curves: one panel per metric, one line per arm that logged it, the run's CSV interpolated
     png = out.with_suffix(".png")
     assert png.is_file() and [p for _, p in saved] == [png]
@@ -107,3 +108,36 @@ def test_every_arm_runs_on_minigrid_and_aggregates(tmp_path, capsys, monkeypatch
                 assert y[-1] == pytest.approx(res[m][metric]["iqm"]), m
             drawn += 1
     assert drawn >= 3 * len(mod.METHODS)
+
+    # evaluate: each final policy from the env's own starts, logged where aggregate reads it
+    evals = mod.main(["evaluate", "--env", "multiroom", "--root", str(tmp_path), "--frames", "2048", "--episodes-per-env", "1",
+                      "--eval-envs", "2", "--export", ""])
+    assert sorted(evals) == sorted(f"{m}/seed0" for m in mod.METHODS)
+    assert mod.main(["evaluate", "--env", "multiroom", "--root", str(tmp_path), "--frames", "4096", "--export", ""]) == {}  # unfinished: skipped
+    evaluated = mod.main(["aggregate", "--env", "multiroom", "--root", str(tmp_path), "--out", str(out)])
+    for method, e in evals.items():
+        method = method.split("/")[0]
+        assert e["episodes"] == 2 and 0 <= e["eval/start_success"] <= 1, method
+        assert 1 <= e["eval/start_episode_length"] <= 80, method  # MultiRoom-N4-S5 caps episodes at 80 steps
+        run = mod.run_dir(tmp_path, "multiroom", method, 0)
+        assert _rows(run, "eval/start_success") == [(res[method]["frames"], pytest.approx(e["eval/start_success"]))]
+        for metric in mod.START_EVAL:
+            assert evaluated[method][metric]["per_seed"] == [pytest.approx(e[metric])], (method, metric)
+        assert {k: v for k, v in evaluated[method].items() if k not in mod.START_EVAL} == res[method], method
+    assert "eval/start_success" in capsys.readouterr().out
+
+
+def test_first_episodes_takes_each_envs_first_episodes():
+    """Each env's first episodes, not every episode that ended: a run of short
+    successful episodes must not outweigh an env's one long failure."""
+    import torch
+
+    mod = _exploration()
+    done = torch.tensor([[0, 1, 0, 1, 1, 0], [0, 0, 0, 0, 1, 0]], dtype=torch.bool)
+    success = torch.tensor([[0, 1, 0, 0, 1, 0], [0, 0, 0, 0, 0, 0]], dtype=torch.bool)
+    s, length = mod.first_episodes(done, success, 1)
+    assert s.tolist() == [[True], [False]] and length.tolist() == [[2], [5]]
+    s, length = mod.first_episodes(done[:1], success[:1], 3)
+    assert s.tolist() == [[True, False, True]] and length.tolist() == [[2, 2, 1]]
+    with pytest.raises(ValueError, match="fewer than the 2 asked for"):
+        mod.first_episodes(done, success, 2)
