@@ -96,6 +96,11 @@ def export_run(run: Path, dest: Path, env: str) -> Path:
     return dest
 
 
+def checkpoint_frames(saved: dict) -> int:
+    """The frames a loaded checkpoint was written at (top level: before the Checkpointer)."""
+    return int(saved["counters"]["frames"] if "counters" in saved else saved["frames"])
+
+
 def run_one(root: Path, env: str, method: str, seed: int, frames: int, extra: list[str], intrinsic_norm: str = "rnd",
             export: Path | None = None, folder: str | None = None) -> str:
     """Run (or resume) one grid cell; ``"exported"`` if ``export`` holds it finished already."""
@@ -108,8 +113,7 @@ def run_one(root: Path, env: str, method: str, seed: int, frames: int, extra: li
     ckpt = out / "checkpoint.pt"
     args = [f"env={env}", f"seed={seed}", f"total_frames={frames}", f"output_dir={out}", "progress=false", *arm_args(method, intrinsic_norm), *extra]
     if ckpt.is_file():
-        saved = load_checkpoint(ckpt)
-        done = int(saved["counters"]["frames"] if "counters" in saved else saved["frames"])  # (the latter: before the Checkpointer)
+        done = checkpoint_frames(load_checkpoint(ckpt))
         if done >= frames:
             if done_at is not None:
                 export_run(out, done_at, env)
@@ -206,8 +210,7 @@ def evaluate_runs(root: Path, export: Path | None, folder: str, methods: list[st
         for run in sorted((root / folder / method).glob("seed*")):
             if not (run / "checkpoint.pt").is_file():
                 continue
-            saved = load_checkpoint(run / "checkpoint.pt")
-            done = int(saved["counters"]["frames"] if "counters" in saved else saved["frames"])
+            done = checkpoint_frames(load_checkpoint(run / "checkpoint.pt"))
             if done < frames:
                 continue
             result = evaluate_from_start(run, **kw)
@@ -288,6 +291,9 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_intermixed_args(argv)  # recipe overrides may come before or after the options
     if args.at_frames is not None and args.at_frames <= 0:
         p.error(f"--at-frames must be a positive number of frames, got {args.at_frames}")
+    for flag, value in (("--episodes-per-env", args.episodes_per_env), ("--eval-envs", args.eval_envs)):
+        if value <= 0:
+            p.error(f"{flag} must be positive, got {value}")
     root = Path(args.root)
     extra = list(args.extra)
     if args.quick:

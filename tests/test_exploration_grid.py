@@ -127,7 +127,7 @@ def test_every_arm_runs_on_minigrid_and_aggregates(tmp_path, capsys, monkeypatch
     assert "eval/start_success" in capsys.readouterr().out
 
 
-def test_first_episodes_takes_each_envs_first_episodes():
+def test_first_episodes_takes_each_envs_first_episodes(capsys):
     """Each env's first episodes, not every episode that ended: a run of short
     successful episodes must not outweigh an env's one long failure."""
     import torch
@@ -141,3 +141,7 @@ def test_first_episodes_takes_each_envs_first_episodes():
     assert s.tolist() == [[True, False, True]] and length.tolist() == [[2, 2, 1]]
     with pytest.raises(ValueError, match="fewer than the 2 asked for"):
         mod.first_episodes(done, success, 2)
+    for flag in ("--episodes-per-env", "--eval-envs"):
+        with pytest.raises(SystemExit):
+            mod.main(["evaluate", "--env", "multiroom", flag, "0"])
+        assert f"{flag} must be positive, got 0" in capsys.readouterr().err
