@@ -150,10 +150,11 @@ def first_episodes(done: torch.Tensor, success: torch.Tensor, per_env: int) -> t
 
 
 def evaluate_from_start(run: Path, *, episodes_per_env: int = 8, num_envs: int = 16, seed: int = 20_000,
-                        max_frames: int = 2_000_000) -> dict:
-    """The final policy of ``run`` (its checkpoint), sampled as in training, over
-    ``episodes_per_env`` episodes in each of ``num_envs`` envs that start where
-    the env starts (no resettable memory); the random arm plays uniformly."""
+                        max_frames: int = 2_000_000, saved: dict | None = None) -> dict:
+    """The final policy of ``run`` (its checkpoint, or ``saved`` when already
+    loaded), sampled as in training, over ``episodes_per_env`` episodes in each
+    of ``num_envs`` envs that start where the env starts (no resettable
+    memory); the random arm plays uniformly."""
     from torchrl.collectors import Collector
 
     from torchrl_adventurer.checkpoint import load_checkpoint
@@ -168,7 +169,7 @@ def evaluate_from_start(run: Path, *, episodes_per_env: int = 8, num_envs: int =
     if cfg.get("policy", "ppo") != "random":
         task = task_spec(cfg["env"])
         policy = make_models(env.observation_spec, env.action_spec, image_key=task.obs_key if task.image else None).actor
-        saved = load_checkpoint(run / "checkpoint.pt")
+        saved = load_checkpoint(run / "checkpoint.pt") if saved is None else saved
         policy.load_state_dict(saved.get("parts", saved)["actor"])  # (top level: before the Checkpointer)
     torch.manual_seed(seed + int(cfg.get("seed", 0)))
     per_batch = num_envs * 128
@@ -210,10 +211,11 @@ def evaluate_runs(root: Path, export: Path | None, folder: str, methods: list[st
         for run in sorted((root / folder / method).glob("seed*")):
             if not (run / "checkpoint.pt").is_file():
                 continue
-            done = checkpoint_frames(load_checkpoint(run / "checkpoint.pt"))
+            saved = load_checkpoint(run / "checkpoint.pt")
+            done = checkpoint_frames(saved)
             if done < frames:
                 continue
-            result = evaluate_from_start(run, **kw)
+            result = evaluate_from_start(run, saved=saved, **kw)
             for dest in (run, None if export is None else export / folder / method / run.name):
                 if dest is not None and dest.is_dir():
                     log_start_eval(dest, result, done)

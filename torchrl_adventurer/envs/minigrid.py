@@ -130,7 +130,10 @@ class MiniGridPixels(gym.Wrapper):
         self._lut = np.full((2, 1 << 12), -1, np.int64)
         u = env.unwrapped
         _use_egocentric_image(u)
-        side = u.agent_view_size * self.tile
+        view = u.agent_view_size
+        self._agent_row = np.zeros((view, view), np.int64)  # the lookup table's row of each view cell
+        self._agent_row[view // 2, view - 1] = 1  # the agent, drawn facing up at the bottom centre
+        side = view * self.tile
         self.observation_space = gym.spaces.Dict({
             "pixels": gym.spaces.Box(0, 255, (3, side, side), np.uint8),
             "agent_cell": gym.spaces.Box(0, 10_000, (3,), np.int64),
@@ -161,9 +164,7 @@ class MiniGridPixels(gym.Wrapper):
         if image.max() >= 16:
             raise ValueError(f"MiniGrid cell encodings are expected below 16 (type, colour, state), got {image.reshape(-1, 3).max(0).tolist()}")
         codes = (image[..., 0].astype(np.int64) << 8) | (image[..., 1].astype(np.int64) << 4) | image[..., 2]  # [x, y]
-        ax, ay = view // 2, view - 1  # the agent, drawn facing up at the bottom centre
-        agent = np.zeros(codes.shape, np.int64)
-        agent[ax, ay] = 1
+        agent = self._agent_row
         idx = self._lut[agent, codes]
         if (idx < 0).any():
             for a, c in {(int(a), int(c)) for a, c in zip(agent[idx < 0], codes[idx < 0])}:
