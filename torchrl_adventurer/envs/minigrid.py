@@ -44,15 +44,15 @@ def egocentric_image(u) -> np.ndarray:
 
     MiniGrid builds its egocentric view from ``Grid`` objects: a sliced copy
     of the grid, one rotated copy per quarter turn, the occlusion pass and the
-    encoding, each a loop of ``Grid.get`` / ``Grid.set`` calls. That was over
-    half of a MultiRoom step here (about 7,900 views/s against 4,300 steps/s,
-    measured under load). This is the same computation cell for cell on
-    nested lists (``Grid.slice`` with walls outside the grid,
-    ``Grid.rotate_left`` ``agent_dir + 1`` times, ``Grid.process_vis``, the
-    carried object at the agent's cell, ``Grid.encode``): 2.8x faster, and
-    equal to MiniGrid's own on random walks of every task here
-    (``tests/envs/test_minigrid.py``; minigrid is pinned with the adapter's
-    versions, ``envs.snapshot.WRITTEN_FOR``).
+    encoding, each a loop of ``Grid.get`` / ``Grid.set`` calls; a profile of
+    the recipe on MultiRoom put over half of each env step there. This is the
+    same computation cell for cell on nested lists (``Grid.slice`` with walls
+    outside the grid, ``Grid.rotate_left`` ``agent_dir + 1`` times,
+    ``Grid.process_vis``, the carried object at the agent's cell,
+    ``Grid.encode``), equal to MiniGrid's own on random walks of every task
+    here (``tests/envs/test_minigrid.py``; minigrid is pinned with the
+    adapter's versions, ``envs.snapshot.WRITTEN_FOR``). The recipe's envs step
+    1.5-1.7x faster with it (``benchmarks/pipeline.py --env multiroom``, README).
     """
     n = u.agent_view_size
     top_x, top_y, _, _ = u.get_view_exts()
