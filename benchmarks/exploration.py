@@ -127,6 +127,7 @@ def run_one(root: Path, env: str, method: str, seed: int, frames: int, extra: li
 
 #: what ``evaluate`` logs: the final policy from the env's own starts
 START_EVAL = ("eval/start_success", "eval/start_episode_length")
+SUCCESS = "train/success_rate"
 
 
 def first_episodes(done: torch.Tensor, success: torch.Tensor, per_env: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -234,6 +235,16 @@ def _final(run: Path, metric: str, at: int | None = None) -> float | None:
     return float(tail.mean())
 
 
+def _first_above(run: Path, metric: str, level: float, at: int | None = None) -> int | None:
+    """The first logged frame at which ``metric`` exceeds ``level`` (None: never), which
+    says when an arm found the solution, where the final value says only whether it kept it."""
+    from torchrl_adventurer.plotting import read_scalar
+
+    rows = read_scalar(run, metric, at)
+    above = [int(f) for f, v in rows if v > level] if len(rows) else []
+    return above[0] if above else None
+
+
 def _frames_done(run: Path) -> int:
     from torchrl_adventurer.plotting import read_scalar
 
@@ -269,6 +280,8 @@ def aggregate(root: Path, env: str, at: int | None = None, folder: str | None = 
                 continue
             est = bootstrap_estimate(torch.tensor(vals, dtype=torch.float64), statistic="iqm", generator=torch.Generator().manual_seed(0))
             res[method][metric] = {"iqm": float(est["estimate"]), "ci_low": float(est["ci_low"]), "ci_high": float(est["ci_high"]), "per_seed": vals}
+        if SUCCESS in final_metrics(env):
+            res[method]["first_success_above_half"] = [_first_above(r, SUCCESS, 0.5, at) for r in runs]
     return res
 
 
@@ -321,13 +334,25 @@ def main(argv: list[str] | None = None) -> dict:
     shown = [m for m in (*final_metrics(args.env), *DIAGNOSTICS) if any(len(read_scalar(r, m, args.at_frames)) for r in runs)]
     if shown:  # no empty panels (eval/success of runs with eval_every=0)
         plot_runs(runs, out.with_suffix(".png"), metrics=tuple(shown), max_frames=args.at_frames)
-    names = (*final_metrics(args.env), *(m for m in START_EVAL if any(m in r for r in res.values())))
-    lines = ["| method | seeds | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    print(markdown_table(res, args.env))
+    return res
+
+
+def markdown_table(res: dict, env: str) -> str:
+    """The README's table of an aggregate: IQM [95 % CI] of each metric; with success,
+    also the per-seed success values and the first frame at which each seed passed 0.5."""
+    names = (*final_metrics(env), *(m for m in START_EVAL if any(m in r for r in res.values())))
+    seeded = [m for m in (SUCCESS, "eval/start_success") if m in names]
+    first = any("first_success_above_half" in r for r in res.values())
+    head = [*names, *(f"{m}, per seed" for m in seeded), *(["first frame with train/success_rate > 0.5, per seed"] if first else [])]
+    lines = ["| method | seeds | " + " | ".join(head) + " |", "|---|---|" + "---|" * len(head)]
     for method, r in res.items():
         cells = [f"{r[m]['iqm']:.2f} [{r[m]['ci_low']:.2f}, {r[m]['ci_high']:.2f}]" if m in r else "-" for m in names]
+        cells += [", ".join(f"{v:.2f}" for v in r[m]["per_seed"]) if m in r else "-" for m in seeded]
+        if first:
+            cells.append(", ".join("never" if f is None else f"{round(f / 1000)}k" for f in r.get("first_success_above_half", [])) or "-")
         lines.append(f"| {method} | {r['seeds']} | " + " | ".join(cells) + " |")
-    print("\n".join(lines))
-    return res
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

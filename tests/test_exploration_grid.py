@@ -145,3 +145,22 @@ def test_first_episodes_takes_each_envs_first_episodes(capsys):
         with pytest.raises(SystemExit):
             mod.main(["evaluate", "--env", "multiroom", flag, "0"])
         assert f"{flag} must be positive, got 0" in capsys.readouterr().err
+
+
+def test_aggregate_records_when_each_seed_first_passed_half_success(tmp_path):
+    """The first frame each seed's training success passed 0.5 (not reached: None), read as
+    the runs stood at ``at``, and the README's table that prints it beside per-seed values."""
+    mod = _exploration()
+    logged = {0: [(1024, 0.0), (2048, 0.5), (3072, 0.9), (4096, 0.1)], 1: [(1024, 0.0), (2048, 0.2), (3072, 0.3), (4096, 0.6)]}
+    for seed, rows in logged.items():
+        run = mod.run_dir(tmp_path, "multiroom", "ppo", seed)
+        for metric, values in (("train/success_rate", rows), ("time/sps", [(f, 100.0) for f, _ in rows])):
+            (run / "csv" / "scalars" / metric).parent.mkdir(parents=True, exist_ok=True)
+            (run / "csv" / "scalars" / f"{metric}.csv").write_text("".join(f"{f},{v}\n" for f, v in values))
+    res = mod.aggregate(tmp_path, "multiroom")
+    assert res["ppo"]["first_success_above_half"] == [3072, 4096]  # 0.5 itself is not above half
+    assert mod.aggregate(tmp_path, "multiroom", at=3072)["ppo"]["first_success_above_half"] == [3072, None]
+    table = mod.markdown_table(res, "multiroom").splitlines()
+    assert table[0].endswith("| train/success_rate, per seed | first frame with train/success_rate > 0.5, per seed |")
+    assert table[2].startswith("| ppo | 2 | ") and table[2].endswith("| 0.38, 0.28 | 3k, 4k |")  # last-10 means: 1.5 / 4, 1.1 / 4
+    assert "train/success_rate" not in mod.markdown_table(mod.aggregate(tmp_path, "montezuma"), "montezuma")  # nothing there: no rows
