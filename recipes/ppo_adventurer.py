@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> Path:
     ray_collectors = cfg.num_collectors if cfg.collector == "ray" else None
     per_worker = cfg.num_envs // (workers or (ray_collectors or 1) * cfg.num_workers_per_collector)
     in_env = novelty if workers or cfg.resettable else None
-    memory = dict(memory_size=cfg.memory_size, memory_weighting=cfg.memory_weighting,
+    memory = dict(memory_size=cfg.memory_size, memory_weighting=cfg.memory_weighting, memory_probability=cfg.memory_probability,
                   epoch_length=per_worker * cfg.rollout_steps) if cfg.resettable else {}
     env_fn = functools.partial(make_worker_env, name=cfg.env, num_envs=per_worker, seed=cfg.seed, novelty=in_env,
                                clip_reward=cfg.clip_reward, vector=cfg.vector_env, **memory, **env_kwargs)

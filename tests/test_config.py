@@ -37,6 +37,7 @@ VALIDATE_CASES = [
     ("obs_norm_warmup", ["obs_norm_warmup=-1"], r"obs_norm_warmup must be >= 0, got -1"),
     ("random_policy", ["policy=random"], r"policy=random trains nothing: set novelty=none \(and resettable=false\)"),
     ("resettable_without_novelty", ["novelty=none", "resettable=true"], r"resettable=true needs a novelty estimator \(novelty=none"),
+    ("memory_probability", ["memory_probability=0.5"], r"memory_probability is a resettable=true key: set resettable=true"),
     # names both keys and neither value (see the report)
     ("eval_every", ["eval_every=-1"], r"eval_every must be >= 0 \(0: no evaluation\), got -1"),
     ("eval_max_steps", ["eval_max_steps=0"], r"eval_max_steps must be positive, got 0"),

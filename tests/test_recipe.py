@@ -195,14 +195,18 @@ def test_recipe_with_rnd_reward_normalisation(tmp_path):
     assert "filter_state" in load_checkpoint(out / "checkpoint.pt")["parts"]["reward_norm"]
 
 
-@pytest.mark.parametrize("env, collector", [("fetch_pick_and_place", "single"), ("montezuma", "multi")])
-def test_resettable_recipe_starts_episodes_from_memory(env, collector, tmp_path):
+@pytest.mark.parametrize("env, collector, probability", [("fetch_pick_and_place", "single", 1.0), ("montezuma", "multi", 1.0),
+                                                         ("fetch_pick_and_place", "single", 0.0)])
+def test_resettable_recipe_starts_episodes_from_memory(env, collector, probability, tmp_path):
     out = _run(tmp_path, f"env={env}", f"collector={collector}", "num_workers=2", "resettable=true", "memory_size=4",
-               "max_episode_steps=10", "rollout_steps=16", "total_frames=128")
+               "max_episode_steps=10", "rollout_steps=16", "total_frames=128", f"memory_probability={probability}")
     rows = (out / "csv" / "scalars" / "train" / "episodes_from_memory.csv").read_text().splitlines()
     fractions = [float(r.split(",")[1]) for r in rows]
     assert fractions[0] == 0.0  # first epoch: plain resets
-    assert max(fractions[1:]) > 0.5  # later epochs: episodes start from the memory
+    if probability:
+        assert max(fractions[1:]) > 0.5  # later epochs: episodes start from the memory
+    else:  # memory_probability=0: the memory fills, and no episode starts from it
+        assert len(fractions) > 1 and not any(fractions)
     assert (out / "csv" / "scalars" / "novelty" / "memory_max.csv").is_file()
 
 

@@ -125,14 +125,16 @@ def _find_transform(env, cls: type):
 
 
 def make_worker_env(worker: int, name: str, *, num_envs: int, seed: int = 0, novelty: NoveltyTransform | None = None,
-                    memory_size: int | None = None, memory_weighting: str = "uniform", epoch_length: int | None = None, **env_kwargs) -> EnvBase:
+                    memory_size: int | None = None, memory_weighting: str = "uniform", epoch_length: int | None = None,
+                    memory_probability: float = 1.0, **env_kwargs) -> EnvBase:
     """Worker ``worker``'s envs (:func:`~torchrl_adventurer.envs.factory.make_env`
     with ``env_kwargs``, seeds from ``seed + 1000 * worker``, always with a batch
     dim), scoring their novelty in the env with ``novelty``; with
     ``memory_size`` (K), the resettable premise after it: a
     :class:`NoveltyMemory` of this worker whose epoch is ``epoch_length`` steps
     (one collector batch of the worker), in a :class:`ResetToNovelState` over
-    :class:`~torchrl_adventurer.envs.EnvSnapshot`. Picklable as a
+    :class:`~torchrl_adventurer.envs.EnvSnapshot` that starts a reset from
+    memory with probability ``memory_probability``. Picklable as a
     ``functools.partial``, for collector workers."""
     if memory_size is not None and novelty is None:
         raise ValueError("the resettable premise (memory_size) needs a novelty estimator to rank states by")
@@ -141,7 +143,7 @@ def make_worker_env(worker: int, name: str, *, num_envs: int, seed: int = 0, nov
         env.append_transform(_copy(novelty))
     if memory_size is not None:
         env.append_transform(ResetToNovelState(NoveltyMemory(memory_size, weighting=memory_weighting, epoch_length=epoch_length,
-                                                             seed=seed + worker)))
+                                                             seed=seed + worker), probability=memory_probability))
     return env
 
 

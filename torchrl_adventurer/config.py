@@ -20,7 +20,7 @@ GROUPS = {
     "novelty": ("novelty", "novelty_kwargs", "alpha", "beta", "gamma_int", "episodic_intrinsic", "intrinsic_norm",
                 "intrinsic_norm_decay", "novelty_epochs", "novelty_fraction", "novelty_minibatches", "novelty_lr",
                 "novelty_max_failures", "obs_norm_warmup",
-                "resettable", "memory_size", "memory_weighting"),
+                "resettable", "memory_size", "memory_weighting", "memory_probability"),
     "ppo": ("lr", "gamma_ext", "lmbda", "ppo_epochs", "num_minibatches", "clip_epsilon", "entropy_coef", "critic_coef", "max_grad_norm"),
     "logging": ("output_dir", "logger", "progress", "eval_every", "eval_max_steps", "checkpoint_every", "resume"),
 }
@@ -126,6 +126,12 @@ class PPOConfig:
     memory_size: int = 64
     """K, states kept per epoch and collector process"""
     memory_weighting: Literal["uniform", "novelty"] = "uniform"
+    memory_probability: float = 1.0
+    """chance that a reset starts from a memory state (from the second epoch on).
+    1.0 (Appendix A) starts every episode from memory, so once the start is
+    familiar the policy never trains from it (MiniGrid's resettable arm learns
+    the goal from memory states, not from the env's start); below 1 the other
+    episodes start where the env starts"""
     # ---- PPO (CleanRL ppo_atari defaults)
     lr: float = 2.5e-4
     gamma_ext: float = 0.999
@@ -169,7 +175,7 @@ class PPOConfig:
                 errs.append(f"{name} must be positive, got {getattr(self, name)}")
         if errs and any(getattr(self, n) <= 0 for n in counts):  # the checks below divide by them
             raise ValueError("bad config: " + "; ".join(errs))
-        for name in ("alpha", "gamma_ext", "gamma_int", "lmbda", "sticky_prob"):
+        for name in ("alpha", "gamma_ext", "gamma_int", "lmbda", "sticky_prob", "memory_probability"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 errs.append(f"{name} must lie in [0, 1], got {getattr(self, name)}")
         if not 0.0 < self.novelty_fraction <= 1.0:
@@ -192,6 +198,8 @@ class PPOConfig:
             errs.append("policy=random trains nothing: set novelty=none (and resettable=false)")
         if self.resettable and self.novelty == "none":
             errs.append("resettable=true needs a novelty estimator (novelty=none has no novelty to rank states by)")
+        if not self.resettable and self.memory_probability != 1.0:
+            errs.append("memory_probability is a resettable=true key: set resettable=true")
         if self.eval_every < 0:
             errs.append(f"eval_every must be >= 0 (0: no evaluation), got {self.eval_every}")
         if self.eval_max_steps <= 0:

@@ -111,6 +111,27 @@ def test_from_epoch_one_resets_start_from_memory_states():
         assert any(torch.equal(td["observation"], o) for o in kept_obs)
 
 
+@pytest.mark.parametrize("probability", [0.0, 0.5])
+def test_below_probability_one_the_other_resets_start_where_the_env_starts(probability):
+    """``probability`` (the recipe's ``memory_probability``): that share of resets
+    restores a memory state, the others are the env's own resets."""
+    env = make_single_env("fetch_pick_and_place", seed=0)
+    est = make_estimator("bigan", tuple(env.observation_spec["observation"].shape), hidden=16, latent_dim=4)
+    mem = NoveltyMemory(5, epoch_length=60, seed=0)
+    env = TransformedEnv(env, Compose(EnvSnapshot(), NoveltyTransform(est), ResetToNovelState(mem, probability=probability)))
+    env.rollout(60, break_when_any_done=False)
+    assert mem.previous_size == 5
+    kept_obs = [restore(make_single_env("fetch_pick_and_place"), decode_state(s))["observation"] for _, s in mem.previous_items()]
+    flags = []
+    for _ in range(120):
+        td = env.reset()
+        flags.append(bool(td["reset_from_memory"]))
+        assert flags[-1] == any(torch.equal(td["observation"], o) for o in kept_obs)  # the flag says where it started
+    assert 0.35 * 120 <= sum(flags) <= 0.65 * 120 if probability else not any(flags)  # Binomial(120, 0.5): 4.4 sigma apart
+    with pytest.raises(ValueError, match=r"probability must lie in \[0, 1\], got 1.5"):
+        ResetToNovelState(mem, probability=1.5)
+
+
 def test_serial_env_scores_in_one_batch_and_restores_only_the_envs_being_reset():
     env = make_env("fetch_pick_and_place", num_envs=2, seed=0, snapshots=True)
     est = make_estimator("bigan", tuple(env.observation_spec["observation"].shape[-1:]), hidden=16, latent_dim=4)
