@@ -241,8 +241,8 @@ def _first_above(run: Path, metric: str, level: float, at: int | None = None) ->
     from torchrl_adventurer.plotting import read_scalar
 
     rows = read_scalar(run, metric, at)
-    above = [int(f) for f, v in rows if v > level] if len(rows) else []
-    return above[0] if above else None
+    above = rows[rows[:, 1] > level, 0]
+    return int(above[0]) if len(above) else None
 
 
 def _frames_done(run: Path) -> int:
@@ -342,9 +342,9 @@ def markdown_table(res: dict, env: str) -> str:
     """The README's table of an aggregate: IQM [95 % CI] of each metric; with success,
     also the per-seed success values and the first frame at which each seed passed 0.5."""
     names = (*final_metrics(env), *(m for m in START_EVAL if any(m in r for r in res.values())))
-    seeded = [m for m in (SUCCESS, "eval/start_success") if m in names]
+    seeded = [m for m in (SUCCESS, START_EVAL[0]) if m in names]
     first = any("first_success_above_half" in r for r in res.values())
-    head = [*names, *(f"{m}, per seed" for m in seeded), *(["first frame with train/success_rate > 0.5, per seed"] if first else [])]
+    head = [*names, *(f"{m}, per seed" for m in seeded), *([f"first frame with {SUCCESS} > 0.5, per seed"] if first else [])]
     lines = ["| method | seeds | " + " | ".join(head) + " |", "|---|---|" + "---|" * len(head)]
     for method, r in res.items():
         cells = [f"{r[m]['iqm']:.2f} [{r[m]['ci_low']:.2f}, {r[m]['ci_high']:.2f}]" if m in r else "-" for m in names]

@@ -93,18 +93,28 @@ def test_memory_keeps_the_true_top_k_and_rotates():
         NoveltyMemory(3).sample()
 
 
-def test_from_epoch_one_resets_start_from_memory_states():
+def _resettable_fetch(**kwargs) -> tuple[TransformedEnv, NoveltyMemory]:
+    """Fetch with a small BiGAN and a 5-state memory whose epoch is 60 steps."""
     env = make_single_env("fetch_pick_and_place", seed=0)
     est = make_estimator("bigan", tuple(env.observation_spec["observation"].shape), hidden=16, latent_dim=4)
     mem = NoveltyMemory(5, epoch_length=60, seed=0)
-    env = TransformedEnv(env, Compose(EnvSnapshot(), NoveltyTransform(est), ResetToNovelState(mem)))
+    return TransformedEnv(env, Compose(EnvSnapshot(), NoveltyTransform(est), ResetToNovelState(mem, **kwargs))), mem
+
+
+def _kept_observations(mem: NoveltyMemory) -> list[torch.Tensor]:
+    """The observations of the states the memory kept last epoch."""
+    return [restore(make_single_env("fetch_pick_and_place"), decode_state(s))["observation"] for _, s in mem.previous_items()]
+
+
+def test_from_epoch_one_resets_start_from_memory_states():
+    env, mem = _resettable_fetch()
     check_env_specs(env)  # (its rollout also feeds the memory)
     mem.rotate(), mem.rotate()  # start clean: first epoch
     epoch0 = env.rollout(60, break_when_any_done=False)
     assert not epoch0["reset_from_memory"].any()  # plain resets in the first epoch
     assert "env_state" not in epoch0.keys(True) and ("next", "env_state") not in epoch0.keys(True)  # not stored
     assert mem.previous_size == 5  # rotated after 60 steps
-    kept_obs = [restore(make_single_env("fetch_pick_and_place"), decode_state(s))["observation"] for _, s in mem.previous_items()]
+    kept_obs = _kept_observations(mem)
     for _ in range(3):
         td = env.reset()
         assert td["reset_from_memory"].all()
@@ -115,13 +125,10 @@ def test_from_epoch_one_resets_start_from_memory_states():
 def test_below_probability_one_the_other_resets_start_where_the_env_starts(probability):
     """``probability`` (the recipe's ``memory_probability``): that share of resets
     restores a memory state, the others are the env's own resets."""
-    env = make_single_env("fetch_pick_and_place", seed=0)
-    est = make_estimator("bigan", tuple(env.observation_spec["observation"].shape), hidden=16, latent_dim=4)
-    mem = NoveltyMemory(5, epoch_length=60, seed=0)
-    env = TransformedEnv(env, Compose(EnvSnapshot(), NoveltyTransform(est), ResetToNovelState(mem, probability=probability)))
+    env, mem = _resettable_fetch(probability=probability)
     env.rollout(60, break_when_any_done=False)
     assert mem.previous_size == 5
-    kept_obs = [restore(make_single_env("fetch_pick_and_place"), decode_state(s))["observation"] for _, s in mem.previous_items()]
+    kept_obs = _kept_observations(mem)
     flags = []
     for _ in range(120):
         td = env.reset()
