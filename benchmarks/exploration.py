@@ -57,6 +57,16 @@ METHODS = {
     "adventurer": ["novelty=bigan"],
     "adventurer_reset": ["novelty=bigan", "resettable=true"],
 }
+#: config keys that make the arms what they are, or only say where and how a run ran: every other key is
+#: a setting the arms of one grid must share (``settings`` in the aggregate; a difference is reported)
+ARM_KEYS = frozenset({"policy", "novelty", "novelty_kwargs", "alpha", "resettable", "memory_size", "memory_weighting",
+                      "memory_probability"})
+RUN_KEYS = frozenset({"seed", "output_dir", "logger", "progress", "checkpoint_every", "resume", "device", "ray_address",
+                      "mp_start_method"})
+#: what configs written before commit 5d0cb98 (optional keys became ``None``) hold for ``None``
+LEGACY_NONE = {"max_episode_steps": 0, "intrinsic_norm_decay": 0.0}
+
+
 def final_metrics(env: str) -> tuple[str, ...]:
     from torchrl_adventurer.metrics import exploration_metrics
 
@@ -260,6 +270,41 @@ def _runs_at(root: Path, env: str, method: str, at: int | None) -> tuple[dict[Pa
     return {r: n for r, n in done.items() if r.name not in incomplete}, incomplete
 
 
+def shared_settings(runs: list[Path]) -> dict:
+    """The settings (config keys outside :data:`ARM_KEYS` and :data:`RUN_KEYS`) of one
+    method's runs: each key's value, or ``{"per_seed": [...]}`` where the seeds differ. Keys
+    of the novelty group (estimator schedule, intrinsic-reward normaliser) are an
+    estimator arm's only: PPO and random play never read them. A key an older run's
+    config does not hold (added since, at a default that kept the old behaviour) is
+    compared among the runs that hold it; renamed keys are left out."""
+    from torchrl_adventurer.config import GROUPS, RENAMED
+
+    configs = [json.loads((r / "config.json").read_text()) for r in runs if (r / "config.json").is_file()]
+    configs = [{k: None if k in LEGACY_NONE and v == LEGACY_NONE[k] else v for k, v in c.items()} for c in configs]
+    estimator = any(c.get("novelty", "none") != "none" for c in configs)
+    skip = ARM_KEYS | RUN_KEYS | set(RENAMED) | (set() if estimator else set(GROUPS["novelty"]))
+    out = {}
+    for key in sorted({k for c in configs for k in c} - skip):
+        values = [c[key] for c in configs if key in c]
+        out[key] = values[0] if all(v == values[0] for v in values) else {"per_seed": values}
+    return out
+
+
+def mismatched_settings(res: dict) -> dict[str, dict[str, object]]:
+    """``{key: {method: value}}`` for each setting the methods of an aggregate do not
+    share, or on which one method's seeds differ: e.g. one arm run with
+    8 envs x 128 steps beside others with 16, which would give it twice the updates per
+    frame. Keys only some methods have (the estimator arms' novelty settings) are
+    compared among those."""
+    out = {}
+    for key in sorted({k for r in res.values() for k in r.get("settings", {})}):
+        values = {m: r["settings"][key] for m, r in res.items() if key in r.get("settings", {})}
+        first = next(iter(values.values()))
+        if any(v != first or isinstance(v, dict) and "per_seed" in v for v in values.values()):
+            out[key] = values
+    return out
+
+
 def aggregate(root: Path, env: str, at: int | None = None, folder: str | None = None) -> dict:
     """IQM and 95 % bootstrap CI over seeds of each method's final metrics; with
     ``at``, read every run as it stood at ``at`` frames and leave out the runs
@@ -282,6 +327,7 @@ def aggregate(root: Path, env: str, at: int | None = None, folder: str | None = 
             res[method][metric] = {"iqm": float(est["estimate"]), "ci_low": float(est["ci_low"]), "ci_high": float(est["ci_high"]), "per_seed": vals}
         if SUCCESS in final_metrics(env):
             res[method]["first_success_above_half"] = [_first_above(r, SUCCESS, 0.5, at) for r in runs]
+        res[method]["settings"] = shared_settings(list(runs))
     return res
 
 
@@ -335,6 +381,9 @@ def main(argv: list[str] | None = None) -> dict:
     if shown:  # no empty panels (eval/success of runs with eval_every=0)
         plot_runs(runs, out.with_suffix(".png"), metrics=tuple(shown), max_frames=args.at_frames)
     print(markdown_table(res, args.env))
+    if differ := mismatched_settings(res):
+        print(f"warning: the methods do not share these settings, so the table does not compare like with like: {json.dumps(differ)}",
+              file=sys.stderr)
     return res
 
 
@@ -352,6 +401,10 @@ def markdown_table(res: dict, env: str) -> str:
         if first:
             cells.append(", ".join("never" if f is None else f"{round(f / 1000)}k" for f in r.get("first_success_above_half", [])) or "-")
         lines.append(f"| {method} | {r['seeds']} | " + " | ".join(cells) + " |")
+    if differ := mismatched_settings(res):
+        lines.append("")
+        lines.append("Settings that differ between the methods: " + "; ".join(
+            f"{key} ({', '.join(f'{m} {json.dumps(v)}' for m, v in values.items())})" for key, values in differ.items()))
     return "\n".join(lines)
 
 

@@ -5,9 +5,11 @@
 # (benchmarks/exploration.py resumes from the run's checkpoint) and is exported to
 # results/exploration/runs when it finishes; cells found there are skipped.
 #
-#   bash scripts/run_grid.sh "multiroom:ppo:3:1000000 multiroom:ppo_rnd:3:1000000" \
+#   bash scripts/run_grid.sh "multiroom:ppo:3:1000000:num_envs=16 multiroom:ppo_rnd:3:1000000:num_envs=16" \
 #                            "montezuma:adventurer:0:262144 fetch_pick_and_place:random:0:100000"
 #
+# (MiniGrid's fixed-layout grid runs 16 envs x 128 steps, the other grids the recipe's 8 x 128: a cell
+# must carry its grid's settings; `exploration.py aggregate` names any setting the arms do not share.)
 # A cell is env:method:seed:frames[:extra recipe args separated by commas], e.g.
 # multiroom:adventurer:0:1000000:layout_seed=none for the procedural layout (its runs go
 # under multiroom_procedural, in runs/grid and in the export). Logs: runs/grid/lane_A.log, lane_B.log. Stop a

@@ -164,3 +164,39 @@ def test_aggregate_records_when_each_seed_first_passed_half_success(tmp_path):
     assert table[0].endswith("| train/success_rate, per seed | first frame with train/success_rate > 0.5, per seed |")
     assert table[2].startswith("| ppo | 2 | ") and table[2].endswith("| 0.38, 0.28 | 3k, 4k |")  # last-10 means: 1.5 / 4, 1.1 / 4
     assert "train/success_rate" not in mod.markdown_table(mod.aggregate(tmp_path, "montezuma"), "montezuma")  # nothing there: no rows
+
+
+def test_aggregate_names_the_settings_the_arms_do_not_share(tmp_path):
+    """An arm run at another batch size (8 envs x 128 beside 16 x 128: twice the updates
+    per frame) is reported, in the aggregate and under the table; the keys that make an arm
+    (novelty, resettable), where a run ran, the novelty settings of arms without an
+    estimator and older configs' encoding of "none" are not differences."""
+    mod = _exploration()
+    base = {"env": "multiroom", "num_envs": 16, "rollout_steps": 128, "lr": 2.5e-4, "max_episode_steps": None, "novelty": "none",
+            "policy": "ppo", "intrinsic_norm": "eq5"}
+    configs = {
+        ("random", 0): {**base, "policy": "random", "output_dir": "a", "max_episode_steps": 0},  # 0: "none" before 5d0cb98
+        ("ppo", 0): {**base, "output_dir": "b", "seed": 0},
+        ("ppo", 1): {**base, "output_dir": "c", "seed": 1, "resume": "c/checkpoint.pt"},
+        ("ppo_rnd", 0): {**base, "novelty": "rnd", "intrinsic_norm": "rnd"},
+        ("adventurer_reset", 0): {**base, "novelty": "bigan", "resettable": True, "intrinsic_norm": "rnd", "num_envs": 8},
+        ("adventurer_reset", 1): {**base, "novelty": "bigan", "resettable": True, "intrinsic_norm": "rnd", "num_envs": 8, "lr": 1e-3},
+    }
+    for (method, seed), cfg in configs.items():
+        run = mod.run_dir(tmp_path, "multiroom", method, seed)
+        (run / "csv" / "scalars" / "time").mkdir(parents=True)
+        (run / "csv" / "scalars" / "time" / "sps.csv").write_text("1024,100.0\n")
+        (run / "config.json").write_text(json.dumps(cfg))
+    res = mod.aggregate(tmp_path, "multiroom")
+    assert res["ppo"]["settings"] == {"env": "multiroom", "num_envs": 16, "rollout_steps": 128, "lr": 2.5e-4, "max_episode_steps": None}
+    assert res["random"]["settings"] == res["ppo"]["settings"]
+    assert res["ppo_rnd"]["settings"] == {**res["ppo"]["settings"], "intrinsic_norm": "rnd"}
+    assert res["adventurer_reset"]["settings"]["lr"] == {"per_seed": [2.5e-4, 1e-3]}
+    assert mod.mismatched_settings(res) == {
+        "num_envs": {"random": 16, "ppo": 16, "ppo_rnd": 16, "adventurer_reset": 8},
+        "lr": {"random": 2.5e-4, "ppo": 2.5e-4, "ppo_rnd": 2.5e-4, "adventurer_reset": {"per_seed": [2.5e-4, 1e-3]}},
+    }
+    last = mod.markdown_table(res, "multiroom").splitlines()[-1]
+    assert last.startswith("Settings that differ between the methods: ") and "adventurer_reset 8" in last and "lr (" in last
+    del res["adventurer_reset"]
+    assert mod.mismatched_settings(res) == {} and "Settings that differ" not in mod.markdown_table(res, "multiroom")
