@@ -98,6 +98,8 @@ def test_rank_correlation_is_spearmans():
 
     assert rank_correlation([1, 5, 9, 40], [0.9, 0.5, 0.4, 0.1]) == pytest.approx(-1.0)  # monotone, whatever the scales
     assert rank_correlation([1, 2, 3, 4], [1, 3, 2, 4]) == pytest.approx(0.8)  # 1 - 6 * 2 / (4 * 15)
+    # ties share their average rank (1.5, 1.5, 3): Pearson of those ranks with 1, 2, 3
+    assert rank_correlation([7, 7, 9], [1, 2, 3]) == pytest.approx(np.corrcoef([1.5, 1.5, 3], [1, 2, 3])[0, 1])
     assert np.isnan(rank_correlation([1, 2], [2, 1]))
     with pytest.raises(ValueError, match="one length"):
         rank_correlation([1, 2, 3], [1, 2])

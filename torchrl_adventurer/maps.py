@@ -44,16 +44,21 @@ def _save(fig, out_png: str | Path, title: str = "", *, dpi: int = 100) -> Path:
 
 
 def rank_correlation(a, b) -> float:
-    """Spearman's rank correlation of two equally long sequences (ties by
-    order; NaN for fewer than 3 values): how closely novelty falls as the
-    steps spent in a place grow, whatever the two scales."""
+    """Spearman's rank correlation of two equally long sequences (tied values
+    share their average rank; NaN for fewer than 3 values): how closely novelty
+    falls as the steps spent in a place grow, whatever the two scales."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     if len(a) != len(b):
         raise ValueError(f"rank_correlation needs sequences of one length, got {len(a)} and {len(b)}")
     if len(a) < 3:
         return float("nan")
-    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
-    return float(np.corrcoef(ra, rb)[0, 1])
+    return float(np.corrcoef(_average_ranks(a), _average_ranks(b))[0, 1])
+
+
+def _average_ranks(x: np.ndarray) -> np.ndarray:
+    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    last = np.cumsum(counts) - 1  # 0-based rank of each distinct value's last copy
+    return (last - (counts - 1) / 2)[inverse]
 
 
 def reachable_cells(u) -> set[tuple[int, int]]:
