@@ -327,7 +327,8 @@ def aggregate(root: Path, env: str, at: int | None = None, folder: str | None = 
             res[method][metric] = {"iqm": float(est["estimate"]), "ci_low": float(est["ci_low"]), "ci_high": float(est["ci_high"]), "per_seed": vals}
         if SUCCESS in final_metrics(env):
             res[method]["first_success_above_half"] = [_first_above(r, SUCCESS, 0.5, at) for r in runs]
-        res[method]["settings"] = shared_settings(list(runs))
+        if runs:
+            res[method]["settings"] = shared_settings(list(runs))
     return res
 
 
