@@ -1,5 +1,7 @@
 """The exploration pictures draw the counts and scores they are given, where they belong."""
 
+import warnings
+
 import matplotlib.figure
 import numpy as np
 import pytest
@@ -101,5 +103,8 @@ def test_rank_correlation_is_spearmans():
     # ties share their average rank (1.5, 1.5, 3): Pearson of those ranks with 1, 2, 3
     assert rank_correlation([7, 7, 9], [1, 2, 3]) == pytest.approx(np.corrcoef([1.5, 1.5, 3], [1, 2, 3])[0, 1])
     assert np.isnan(rank_correlation([1, 2], [2, 1]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # undefined, not a numpy division warning
+        assert np.isnan(rank_correlation([3, 3, 3], [1, 2, 3]))
     with pytest.raises(ValueError, match="one length"):
         rank_correlation([1, 2, 3], [1, 2])

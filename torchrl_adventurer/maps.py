@@ -45,12 +45,13 @@ def _save(fig, out_png: str | Path, title: str = "", *, dpi: int = 100) -> Path:
 
 def rank_correlation(a, b) -> float:
     """Spearman's rank correlation of two equally long sequences (tied values
-    share their average rank; NaN for fewer than 3 values): how closely novelty
-    falls as the steps spent in a place grow, whatever the two scales."""
+    share their average rank; NaN for fewer than 3 values, or where either is
+    constant): how closely novelty falls as the steps spent in a place grow,
+    whatever the two scales."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     if len(a) != len(b):
         raise ValueError(f"rank_correlation needs sequences of one length, got {len(a)} and {len(b)}")
-    if len(a) < 3:
+    if len(a) < 3 or np.ptp(a) == 0 or np.ptp(b) == 0:
         return float("nan")
     return float(np.corrcoef(_average_ranks(a), _average_ranks(b))[0, 1])
 
