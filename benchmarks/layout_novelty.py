@@ -47,24 +47,14 @@ def room_scores(estimator, layout_seed: int, task: str = "multiroom") -> dict[in
     """``{room: B of the views from that room's cells}``: every free cell the agent can
     reach on the reset layout ``layout_seed``, each of the 4 directions."""
     from torchrl_adventurer.envs.minigrid import make_minigrid_gym
-    from torchrl_adventurer.maps import reachable_cells
+    from torchrl_adventurer.maps import minigrid_views
 
     env = make_minigrid_gym(task, layout_seed=layout_seed)
     env.reset()
-    u = env.unwrapped
-    views, rooms = [], []
-    for x, y in sorted(reachable_cells(u)):
-        cell = u.grid.get(x, y)
-        if cell is not None and not cell.can_overlap():
-            continue
-        for d in range(4):
-            u.agent_pos, u.agent_dir = (x, y), d
-            obs = env.observe()
-            views.append(obs["pixels"])
-            rooms.append(int(obs["agent_cell"][2]))
+    views, where = minigrid_views(env)
     env.close()
-    scores = estimator.score(torch.from_numpy(np.stack(views))).numpy()
-    rooms = np.asarray(rooms)
+    scores = estimator.score(torch.from_numpy(views)).numpy()
+    rooms = where[:, 2]
     return {int(k): scores[rooms == k] for k in np.unique(rooms)}
 
 

@@ -19,7 +19,7 @@ from .metrics import CELL_BIN, OBJECT_BIN
 from .novelty.base import NoveltyEstimator
 
 __all__ = ["MONTEZUMA_PYRAMID", "minigrid_novelty_grid", "montezuma_novelty_cells", "plot_fetch_coverage", "plot_minigrid_maps",
-           "plot_montezuma_maps", "rank_correlation", "reachable_cells"]
+           "minigrid_views", "plot_montezuma_maps", "rank_correlation", "reachable_cells"]
 
 #: the first level's 24 rooms, row by row from the top, centred as on the game's map (room 1 is the start)
 MONTEZUMA_PYRAMID = ((0, 1, 2), (3, 4, 5, 6, 7), (8, 9, 10, 11, 12, 13, 14), (15, 16, 17, 18, 19, 20, 21, 22, 23))
@@ -80,6 +80,26 @@ def reachable_cells(u) -> set[tuple[int, int]]:
     return seen
 
 
+def minigrid_views(env) -> tuple[np.ndarray, np.ndarray]:
+    """The agent's view from every free cell it can reach on ``env``'s current
+    layout (a :class:`MiniGridPixels` env), in each of the 4 directions:
+    ``views`` ``[4 n, C, H, W]`` (cell by cell, directions 0-3 within a cell) and
+    each view's ``(x, y, room)`` ``[4 n, 3]``. The agent is placed by hand, so
+    reset the env before playing on."""
+    u = env.unwrapped
+    views, where = [], []
+    for x, y in sorted(reachable_cells(u)):
+        cell = u.grid.get(x, y)
+        if cell is not None and not cell.can_overlap():
+            continue
+        for d in range(4):
+            u.agent_pos, u.agent_dir = (x, y), d
+            obs = env.observe()
+            views.append(obs["pixels"])
+            where.append(obs["agent_cell"])
+    return np.stack(views), np.stack(where)
+
+
 @torch.no_grad()
 def minigrid_novelty_grid(task: str, estimator: NoveltyEstimator, *, layout_seed: int = 1) -> np.ndarray:
     """The estimator's novelty of the agent's view from every free cell the
@@ -90,17 +110,9 @@ def minigrid_novelty_grid(task: str, estimator: NoveltyEstimator, *, layout_seed
     env.reset()
     u = env.unwrapped
     out = np.full((u.height, u.width), np.nan)
-    views, where = [], []
-    for x, y in sorted(reachable_cells(u)):
-        cell = u.grid.get(x, y)
-        if cell is not None and not cell.can_overlap():
-            continue
-        for d in range(4):
-            u.agent_pos, u.agent_dir = (x, y), d
-            views.append(env.observe()["pixels"])
-            where.append((y, x))
-    scores = estimator.score(torch.from_numpy(np.stack(views))).reshape(-1, 4).mean(-1).numpy()
-    for (y, x), b in zip(where[::4], scores):
+    views, where = minigrid_views(env)
+    scores = estimator.score(torch.from_numpy(views)).reshape(-1, 4).mean(-1).numpy()
+    for (x, y, _), b in zip(where[::4], scores):
         out[y, x] = b
     env.close()
     return out
