@@ -27,6 +27,11 @@ export folder to aggregate a grid run in several sessions:
 
     python benchmarks/exploration.py aggregate --env multiroom --root results/exploration/runs --out results/exploration/minigrid_multiroom.json
 
+It records each method's settings (every config key but those that make the
+arm and those that say where a run ran) and names, under its table, any the
+methods do not share: a grid compares like with like only at one batch size,
+schedule and budget.
+
 ``evaluate`` plays each finished run's final policy (sampled, as in training)
 from the env's own starts, ``--episodes-per-env`` episodes in each of
 ``--eval-envs`` envs, and logs ``eval/start_success`` and
