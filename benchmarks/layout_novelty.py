@@ -42,10 +42,9 @@ ROOT = Path(__file__).resolve().parents[1]
 LAYOUT_SEED = 30_000
 
 
-@torch.no_grad()
-def room_scores(estimator, layout_seed: int, task: str = "multiroom") -> dict[int, np.ndarray]:
-    """``{room: B of the views from that room's cells}``: every free cell the agent can
-    reach on the reset layout ``layout_seed``, each of the 4 directions."""
+def layout_views(layout_seed: int, task: str = "multiroom") -> tuple[torch.Tensor, np.ndarray]:
+    """The views from every free cell the agent can reach on the reset layout
+    ``layout_seed``, each of the 4 directions, and the room of each view."""
     from torchrl_adventurer.envs.minigrid import make_minigrid_gym
     from torchrl_adventurer.maps import minigrid_views
 
@@ -53,8 +52,16 @@ def room_scores(estimator, layout_seed: int, task: str = "multiroom") -> dict[in
     env.reset()
     views, where = minigrid_views(env)
     env.close()
-    scores = estimator.score(torch.from_numpy(views)).numpy()
-    rooms = where[:, 2]
+    return torch.from_numpy(views), where[:, 2]
+
+
+@torch.no_grad()
+def room_scores(estimator, layout_seed: int | None = None, task: str = "multiroom", *,
+                views: tuple[torch.Tensor, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+    """``{room: B of the views from that room's cells}`` (:func:`layout_views` of
+    ``layout_seed``, or ``views`` rendered already)."""
+    pixels, rooms = views if views is not None else layout_views(layout_seed, task)
+    scores = estimator.score(pixels).numpy()
     return {int(k): scores[rooms == k] for k in np.unique(rooms)}
 
 
@@ -71,29 +78,15 @@ def room_rank_correlation(scores: dict[int, np.ndarray]) -> float:
     return rank_correlation(rooms, np.concatenate(list(scores.values())))
 
 
-def load_estimator(run: Path):
-    """The final estimator of ``run`` (its config and checkpoint), in eval mode."""
-    from torchrl_adventurer.checkpoint import load_checkpoint
-    from torchrl_adventurer.novelty import make_estimator
-
-    cfg = json.loads((run / "config.json").read_text())
-    saved = load_checkpoint(run / "checkpoint.pt")
-    kwargs = {**({"alpha": cfg["alpha"]} if cfg["novelty"] == "bigan" else {}), **cfg.get("novelty_kwargs", {})}
-    estimator = make_estimator(cfg["novelty"], saved["run"]["observation_shape"], **kwargs)
-    estimator.load_state_dict(saved["parts"]["estimator"])
-    return estimator.eval(), int(saved["counters"]["frames"])
-
-
-def measure(run: Path, layouts: int) -> dict:
-    estimator, frames = load_estimator(run)
-    per_layout = [room_scores(estimator, LAYOUT_SEED + i) for i in range(layouts)]
+def measure(estimator, layouts: list[tuple[torch.Tensor, np.ndarray]]) -> dict:
+    """``excess`` per room and the room rank correlation of one estimator, averaged over ``layouts``."""
+    per_layout = [room_scores(estimator, views=v) for v in layouts]
     rooms = sorted({k for s in per_layout for k in s if k != 0})
     ex = [excess(s) for s in per_layout]
     return {
-        "frames": frames,
         "excess": {str(k): statistics.fmean(e[k] for e in ex if k in e) for k in rooms},
         "room_rank_correlation": statistics.fmean(room_rank_correlation(s) for s in per_layout),
-        "layouts": layouts,
+        "layouts": len(layouts),
     }
 
 
@@ -108,15 +101,24 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
     if args.layouts <= 0:
         p.error(f"--layouts must be positive, got {args.layouts}")
+    from torchrl_adventurer.plotting import load_run
+
     res: dict = {"layouts": args.layouts, "layout_seeds": [LAYOUT_SEED, LAYOUT_SEED + args.layouts - 1], "methods": {}}
+    layouts = [layout_views(LAYOUT_SEED + i) for i in range(args.layouts)]  # rendered once, scored by every run
     for method in args.methods:
         runs = sorted(r for r in (Path(args.root) / args.tag / method).glob("seed*") if (r / "checkpoint.pt").is_file())
         if not runs:
             p.error(f"no run with a checkpoint under {Path(args.root) / args.tag / method}")
-        per_seed = {r.name: measure(r, args.layouts) for r in runs}
-        if short := [name for name, m in per_seed.items() if m["frames"] < args.frames]:
+        per_seed, short = {}, []
+        for r in runs:
+            _, ckpt, estimator = load_run(r)
+            frames = int(ckpt["counters"]["frames"])
+            if frames < args.frames:
+                short.append(r.name)
+                continue
+            per_seed[r.name] = {"frames": frames, **measure(estimator.eval(), layouts)}
+        if short:
             print(f"{method}: left out {', '.join(short)} (fewer than {args.frames:,} frames)")
-            per_seed = {name: m for name, m in per_seed.items() if name not in short}
         if not per_seed:
             continue
         rooms = sorted({k for m in per_seed.values() for k in m["excess"]}, key=int)

@@ -124,23 +124,19 @@ def plot_run_pictures(run_dir: str | Path, env: str, metrics, *, estimator=None,
     return out
 
 
-def redraw_run_pictures(run_dir: str | Path) -> list[Path]:
-    """:func:`plot_run_pictures` of a run folder from its ``config.json`` and
-    ``checkpoint.pt`` (the metrics' visit counts and the estimator as last
-    saved): the pictures of a run stopped early, or drawn again after a change
-    of the plotting code."""
+def load_run(run_dir: str | Path):
+    """A run folder's config (``config.json``, as a :class:`PPOConfig`), its
+    checkpoint (``checkpoint.pt``) and its estimator as last saved (``None``
+    for arms without one), built the way the recipe builds it."""
     from .checkpoint import load_checkpoint
     from .collection import make_novelty
     from .config import PPOConfig
     from .envs.factory import make_env, task_spec
-    from .metrics import ExplorationMetrics
 
     run_dir = Path(run_dir)
     saved = json.loads((run_dir / "config.json").read_text())
     cfg = PPOConfig(**{f.name: saved[f.name] for f in dataclasses.fields(PPOConfig) if f.name in saved})
     ckpt = load_checkpoint(run_dir / "checkpoint.pt")
-    metrics = ExplorationMetrics()
-    metrics.load_state_dict(ckpt["parts"]["metrics"])
     estimator = None
     if cfg.novelty != "none":
         env = make_env(cfg.env, **cfg.env_kwargs())
@@ -148,6 +144,20 @@ def redraw_run_pictures(run_dir: str | Path) -> list[Path]:
         env.close()
         novelty.estimator.load_state_dict(ckpt["parts"]["estimator"])
         estimator = novelty.estimator
+    return cfg, ckpt, estimator
+
+
+def redraw_run_pictures(run_dir: str | Path) -> list[Path]:
+    """:func:`plot_run_pictures` of a run folder from its ``config.json`` and
+    ``checkpoint.pt`` (the metrics' visit counts and the estimator as last
+    saved): the pictures of a run stopped early, or drawn again after a change
+    of the plotting code."""
+    from .metrics import ExplorationMetrics
+
+    run_dir = Path(run_dir)
+    cfg, ckpt, estimator = load_run(run_dir)
+    metrics = ExplorationMetrics()
+    metrics.load_state_dict(ckpt["parts"]["metrics"])
     frames = ckpt["counters"]["frames"]
     return plot_run_pictures(run_dir, cfg.env, metrics, estimator=estimator, layout_seed=cfg.layout_seed,
                              title=f"{cfg.env}, {cfg.novelty}, {frames:,} frames")
