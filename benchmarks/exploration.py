@@ -1,6 +1,6 @@
 """Exploration benchmark: a uniform-random policy, PPO, PPO + RND and Adventurer
-(with and without the resettable premise), several seeds, IQM with bootstrap
-confidence intervals.
+(without the resettable premise, with it at every reset, and with it at half
+the resets), several seeds, IQM with bootstrap confidence intervals.
 
 Every arm gets the same treatment: one intrinsic-reward normaliser for all
 (``--intrinsic-norm``, RND's by default), the same estimator schedule, the same
@@ -61,6 +61,9 @@ METHODS = {
     "ppo_rnd": ["novelty=rnd"],
     "adventurer": ["novelty=bigan"],
     "adventurer_reset": ["novelty=bigan", "resettable=true"],
+    # Appendix A restores a memory state at every reset; on MiniGrid's fixed layout that arm never trains from
+    # the env's own start (README). Half the resets from memory keeps half the episodes starting there.
+    "adventurer_reset_half": ["novelty=bigan", "resettable=true", "memory_probability=0.5"],
 }
 #: config keys that make the arms what they are, or only say where and how a run ran: every other key is
 #: a setting the arms of one grid must share (``settings`` in the aggregate; a difference is reported)

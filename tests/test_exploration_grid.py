@@ -16,6 +16,7 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "ppo_rnd": "multiroom / ppo + rnd",
     "adventurer": "multiroom / ppo + bigan",
     "adventurer_reset": "multiroom / ppo + bigan / resettable",
+    "adventurer_reset_half": "multiroom / ppo + bigan / resettable, 0.5 of resets",
 }
 AVERAGED = ("train/success_rate", "train/episode_return")  # over a run's last 10 rows; counts are read at the last row
 
@@ -42,7 +43,9 @@ def test_every_arm_runs_on_minigrid_and_aggregates(tmp_path, capsys, monkeypatch
     # a finished grid is not run again
     assert set(mod.main(["run", "--quick", "--env", "multiroom", "--seeds", "0", "--root", str(tmp_path)]).values()) == {"done"}
     cfg = json.loads((mod.run_dir(tmp_path, "multiroom", "adventurer_reset", 0) / "config.json").read_text())
-    assert cfg["novelty"] == "bigan" and cfg["resettable"] and cfg["intrinsic_norm"] == "rnd"
+    assert cfg["novelty"] == "bigan" and cfg["resettable"] and cfg["intrinsic_norm"] == "rnd" and cfg["memory_probability"] == 1.0
+    cfg = json.loads((mod.run_dir(tmp_path, "multiroom", "adventurer_reset_half", 0) / "config.json").read_text())
+    assert cfg["novelty"] == "bigan" and cfg["resettable"] and cfg["memory_probability"] == 0.5
     assert json.loads((mod.run_dir(tmp_path, "multiroom", "random", 0) / "config.json").read_text())["policy"] == "random"
 
     import matplotlib.figure

@@ -78,6 +78,8 @@ def test_resettable_runs_get_their_own_curve(tmp_path, saved_figures):
     a = _fake_run(tmp_path / "a", frames, [1.0, 4.0, 9.0, 16.0], novelty="bigan", resettable=False)
     b = _fake_run(tmp_path / "b", frames, [2.0, 3.0, 7.0, 5.0], novelty="bigan", resettable=True)
     assert _label(a) == "montezuma / ppo + bigan" and _label(b) == "montezuma / ppo + bigan / resettable"
+    half = _fake_run(tmp_path / "half", frames, [0.0] * 4, novelty="bigan", resettable=True, memory_probability=0.5)
+    assert _label(half) == "montezuma / ppo + bigan / resettable, 0.5 of resets"  # not one curve with every reset's arm
     png = plot_runs([a, b], tmp_path / "c.png", metrics=("train/binned_cells", "train/rooms_visited"), points=4)
     assert png.is_file() and [p for _, p in saved_figures] == [png]
     panels = _panels(saved_figures[0][0])

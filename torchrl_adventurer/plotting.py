@@ -30,7 +30,11 @@ def _label(run_dir: Path) -> str:
         if c.get("policy") == "random":
             return f"{c.get('env', '?')} / random policy"
         novelty = c.get("novelty", "?")
-        return f"{c.get('env', '?')} / " + ("ppo" if novelty == "none" else f"ppo + {novelty}") + (" / resettable" if c.get("resettable") else "")
+        resets = ""
+        if c.get("resettable"):
+            p = c.get("memory_probability", 1.0)
+            resets = " / resettable" + ("" if p == 1.0 else f", {p:g} of resets")
+        return f"{c.get('env', '?')} / " + ("ppo" if novelty == "none" else f"ppo + {novelty}") + resets
     return run_dir.name
 
 
