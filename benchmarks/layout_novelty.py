@@ -56,11 +56,10 @@ def layout_views(layout_seed: int, task: str = "multiroom") -> tuple[torch.Tenso
 
 
 @torch.no_grad()
-def room_scores(estimator, layout_seed: int | None = None, task: str = "multiroom", *,
-                views: tuple[torch.Tensor, np.ndarray] | None = None) -> dict[int, np.ndarray]:
-    """``{room: B of the views from that room's cells}`` (:func:`layout_views` of
-    ``layout_seed``, or ``views`` rendered already)."""
-    pixels, rooms = views if views is not None else layout_views(layout_seed, task)
+def room_scores(estimator, views: tuple[torch.Tensor, np.ndarray]) -> dict[int, np.ndarray]:
+    """``{room: B of the views from that room's cells}``, of one layout's
+    :func:`layout_views` (rendered once, scored by every run's estimator)."""
+    pixels, rooms = views
     scores = estimator.score(pixels).numpy()
     return {int(k): scores[rooms == k] for k in np.unique(rooms)}
 
@@ -80,7 +79,7 @@ def room_rank_correlation(scores: dict[int, np.ndarray]) -> float:
 
 def measure(estimator, layouts: list[tuple[torch.Tensor, np.ndarray]]) -> dict:
     """``excess`` per room and the room rank correlation of one estimator, averaged over ``layouts``."""
-    per_layout = [room_scores(estimator, views=v) for v in layouts]
+    per_layout = [room_scores(estimator, v) for v in layouts]
     rooms = sorted({k for s in per_layout for k in s if k != 0})
     ex = [excess(s) for s in per_layout]
     return {

@@ -33,7 +33,7 @@ def test_room_scores_cover_every_free_cell_in_four_directions_grouped_by_room():
 
     mod = _bench()
     seed = mod.LAYOUT_SEED
-    scores = mod.room_scores(_ByOrder(), seed)
+    scores = mod.room_scores(_ByOrder(), mod.layout_views(seed))
     env = make_minigrid_gym("multiroom", layout_seed=seed)
     env.reset()
     u = env.unwrapped
