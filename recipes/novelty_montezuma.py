@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from torchrl_adventurer.novelty import make_estimator
+from torchrl_adventurer.trainers.adventurer import code_version
 from torchrl_adventurer.validation import room_frames, two_room_protocol
 
 ESTIMATORS = {
@@ -86,6 +87,7 @@ def main(argv: list[str] | None = None) -> dict:
             "bins": 50,
             "kl": "histograms of scores min-max normalised over the setting's four sets, 50 bins, +1e-3 per bin, nats",
         },
+        "code": code_version(),
         "estimators": {},
     }
     for label, (name, kwargs) in ESTIMATORS.items():

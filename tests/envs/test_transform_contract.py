@@ -15,8 +15,7 @@ inverts (or passes through unchanged); its ``state_dict`` round-trips. Only the 
   and a ParallelEnv of Fetch sub-envs, and their errors.
 
 A case that does not apply (no inverse, a batch-only or env-only transform) is asserted as TorchRL's
-contract expects: ``inv`` passes the data through, the input spec is untouched, or a clear error. The tests
-marked ``xfail(strict=True)`` document contract behaviour the package does not have yet.
+contract expects: ``inv`` passes the data through, the input spec is untouched, or a clear error.
 """
 
 import functools
@@ -567,19 +566,15 @@ def test_env_snapshot_on_minigrid_restores_a_state_by_hand_as_its_docstring_show
         assert torch.equal(back["pixels"], td["next", "pixels"][t])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="EnvSnapshot declares restore_state / restore in the state spec only; a SerialEnv / ParallelEnv returns "
-    "only observation and done keys from a sub-env's reset, so its rollouts lack the two state keys its specs "
-    "promise and check_env_specs fails ('keys present in fake but not in real: restore, restore_state'). "
-    "TensorDictPrimer, whose _reset writes state keys too, declares them in the observation spec as well",
-)
 @pytest.mark.parametrize("kind", ["serial", "parallel"])
 def test_env_snapshot_sub_envs_pass_check_env_specs(kind):
-    """TorchRL's serial_trans / parallel_trans case: Serial/ParallelEnv(2, lambda: TransformedEnv(env, t))."""
+    """TorchRL's serial_trans / parallel_trans case: Serial/ParallelEnv(2, lambda: TransformedEnv(env, t)). The
+    batched env passes on a sub-env's observation keys only: the empty restore request is an observation too."""
     env = _batched(kind, functools.partial(_minigrid_snapshot))
     try:
         check_env_specs(env)
+        td = env.rollout(3, break_when_any_done=False)
+        assert not td["next", "restore"].any() and not td["next", "restore_state"].any()
     finally:
         _close(env)
 

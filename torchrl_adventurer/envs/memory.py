@@ -197,8 +197,12 @@ class EnvSnapshot(Transform):
     reset whose input holds ``restore=True`` for an env restores that env to
     the input's ``restore_state`` (state keys, as in TorchRL's stateful envs)
     instead of its fresh initial state, as a new episode (the step cap
-    restarts; ``restore(..., new_episode=True)``). :class:`ResetToNovelState`
-    writes those requests; by hand::
+    restarts; ``restore(..., new_episode=True)``). The two request keys are
+    written back empty at every step and reset, as observations as well as
+    state keys (as ``TensorDictPrimer`` does), so that a ``SerialEnv`` or
+    ``ParallelEnv``, which passes on a sub-env's observation keys only, carries
+    them in its rollouts. :class:`ResetToNovelState` writes the requests, and
+    drops all three keys from what it passes on; by hand::
 
         td = env.reset()
         state = td["env_state"].clone()
@@ -261,8 +265,16 @@ class EnvSnapshot(Transform):
             encode_state(snapshot(g), out[i])
         td.set(self.state_key, out.reshape(*td.batch_size, self.capacity))
 
+    def _empty_request(self, td) -> None:
+        # the request keys, empty, as a TensorDictPrimer writes its keys: observations as well as state keys, so
+        # that a SerialEnv / ParallelEnv (which passes a sub-env's observation keys only) carries them too
+        shape = td.batch_size
+        td.set(self.request_key, torch.zeros(*shape, self.capacity, dtype=torch.uint8))
+        td.set(self.restore_key, torch.zeros(*shape, 1, dtype=torch.bool))
+
     def _step(self, tensordict, next_tensordict):
         self._write_states(next_tensordict)
+        self._empty_request(next_tensordict)
         return next_tensordict
 
     def _reset(self, tensordict, tensordict_reset):
@@ -280,10 +292,7 @@ class EnvSnapshot(Transform):
                     for key, value in stacked.items():
                         tensordict_reset.get(key)[i] = value[i]
         self._write_states(tensordict_reset)
-        # the request keys, empty, as a TensorDictPrimer would: rollouts carry every state key
-        shape = tensordict_reset.batch_size
-        tensordict_reset.set(self.request_key, torch.zeros(*shape, self.capacity, dtype=torch.uint8))
-        tensordict_reset.set(self.restore_key, torch.zeros(*shape, 1, dtype=torch.bool))
+        self._empty_request(tensordict_reset)
         return tensordict_reset
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -295,14 +304,22 @@ class EnvSnapshot(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         self._gym_envs()  # validate, and size the buffers, when the specs are built
         observation_spec[self.state_key] = Unbounded(shape=(*observation_spec.shape, self.capacity), dtype=torch.uint8)
+        observation_spec.update(self._request_spec(observation_spec.shape))
         return observation_spec
 
     def transform_state_spec(self, state_spec: Composite) -> Composite:
         self._gym_envs()
-        shape = state_spec.shape
-        state_spec[self.request_key] = Unbounded(shape=(*shape, self.capacity), dtype=torch.uint8)
-        state_spec[self.restore_key] = Binary(n=1, shape=(*shape, 1), dtype=torch.bool)
+        state_spec.update(self._request_spec(state_spec.shape))
         return state_spec
+
+    def _request_spec(self, shape: torch.Size) -> Composite:
+        return Composite(
+            {
+                self.request_key: Unbounded(shape=(*shape, self.capacity), dtype=torch.uint8),
+                self.restore_key: Binary(n=1, shape=(*shape, 1), dtype=torch.bool),
+            },
+            shape=shape,
+        )
 
 
 def _transforms(t) -> list:
@@ -609,7 +626,9 @@ class ResetToNovelState(Transform):
         self._batch_shape = shape  # the env's batch shape, for the resets that come with no tensordict
         if self.state_key not in observation_spec.keys():
             raise SnapshotError(_NO_SNAPSHOT.format(key=self.state_key))
-        del observation_spec[self.state_key]  # read here, not passed on: a collector would store it
+        for key in (self.state_key, self.request_key, self.restore_key):  # read here, not passed on
+            if key in observation_spec.keys(True):
+                del observation_spec[key]
         observation_spec[K.RESET_FROM_MEMORY] = Binary(n=1, shape=(*shape, 1), dtype=torch.bool)
         observation_spec[K.MEMORY_NOVELTY] = Unbounded(shape=(*shape, 3), dtype=torch.float32)
         observation_spec[K.MEMORY_NEAR_DEATH] = Unbounded(shape=(*shape, 1), dtype=torch.float32)
