@@ -69,6 +69,8 @@ METHODS = {
     # E3B's episodic bonus on each estimator's embedding, times its global novelty (Henaff et al. 2023)
     "rnd_episodic": ["novelty=rnd", "episodic=product"],
     "adventurer_episodic": ["novelty=bigan", "episodic=product"],
+    # the same, the episodic bonus measuring states in E3B's inverse-dynamics embedding instead of E(s)
+    "adventurer_e3b": ["novelty=bigan", "episodic=product", "episodic_embedding=inverse_dynamics"],
     # the share of resets from memory adapts to how often fresh starts still reach new states
     "adventurer_reset_auto": ["novelty=bigan", "resettable=true", "memory_probability=auto"],
     # one estimator of the BiGAN and RND, their standardised scores averaged
@@ -90,6 +92,7 @@ ARM_KEYS = frozenset(
         "memory_probability",
         "episodic",
         "episodic_ridge",
+        "episodic_embedding",
         "intrinsic_norm",
     }
 )

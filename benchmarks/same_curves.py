@@ -20,12 +20,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-#: arm -> recipe overrides: the main job's method (Eq. 5), the grids' arms (RND's normaliser), resettable
+#: arm -> recipe overrides: the main job's method (Eq. 5), the grids' arms (RND's normaliser), resettable,
+#: and an episodic arm
 ARMS = {
     "main_eq5": ["env=multiroom", "novelty=bigan", "num_envs=16"],
     "rnd": ["env=multiroom", "novelty=rnd", "intrinsic_norm=rnd"],
     "adventurer_reset": ["env=multiroom", "novelty=bigan", "intrinsic_norm=rnd", "resettable=true", "layout_seed=none"],
     "ppo_montezuma": ["env=montezuma", "novelty=none", "num_envs=4"],
+    "episodic": ["env=multiroom", "novelty=bigan", "intrinsic_norm=rnd", "episodic=product", "layout_seed=none"],
 }
 #: metrics that measure the machine, not the run
 TIMINGS = ("time/",)
@@ -33,6 +35,9 @@ TIMINGS = ("time/",)
 
 def run(tree: Path, out: Path, frames: int, arms: list[str]) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(tree)}
+    taken = [out / a for a in arms if (out / a).exists()]
+    if taken:  # the recipe would append to the old run's logs: the curves would not be this tree's
+        raise SystemExit(f"{', '.join(map(str, taken))} exist already: remove them or pick another --out")
     for arm, args in ((a, ARMS[a]) for a in arms):
         dest = out / arm
         cmd = [

@@ -13,7 +13,9 @@
 # A cell is env:method:seed:frames[:extra recipe args separated by commas], e.g.
 # multiroom:adventurer:0:1000000:layout_seed=none for the procedural layout (its runs go
 # under multiroom_procedural, in runs/grid and in the export). Logs: runs/grid/lane_A.log, lane_B.log. Stop a
-# lane after its current cell: touch runs/grid/stop_A (or stop_B).
+# lane after its current cell: touch runs/grid/stop_A (or stop_B). The lanes run at nice 19: they take the CPU
+# that nothing else wants, so the test suite (and Ray's workers, which Ray starts at nice 15) run at full speed
+# beside them.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 repo=$(pwd)
@@ -33,7 +35,7 @@ lane() {
             case "$extra" in *layout_seed=none*) tag=(--tag "${env}_procedural") ;; esac
         fi
         echo "$(date +%H:%M:%S) start $cell" >> "runs/grid/lane_$name.log"
-        (cd "$tree" && OMP_NUM_THREADS=1 PYTHONPATH="$tree" .venv/bin/python benchmarks/exploration.py run --env "$env" \
+        (cd "$tree" && OMP_NUM_THREADS=1 PYTHONPATH="$tree" nice -n 19 .venv/bin/python benchmarks/exploration.py run --env "$env" \
             --frames "$frames" --seeds "$seed" --methods "$method" ${tag[@]+"${tag[@]}"} --root "$repo/runs/grid" --export "$repo/results/exploration/runs" \
             eval_every=0 ${args[@]+"${args[@]}"}) >> "runs/grid/lane_$name.log" 2>&1 || echo "$(date +%H:%M:%S) FAILED $cell" >> "runs/grid/lane_$name.log"
         echo "$(date +%H:%M:%S) end $cell" >> "runs/grid/lane_$name.log"

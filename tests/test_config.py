@@ -83,6 +83,11 @@ VALIDATE_CASES = [
     ("episodic_without_novelty", ["novelty=none", "episodic=product"], r"episodic=product combines an episodic bonus"),
     ("episodic_product_ensemble", ["novelty=bigan+rnd", "episodic=product"], r"needs non-negative.*set episodic=sum"),
     ("episodic_ridge", ["episodic_ridge=0"], r"episodic_ridge must be positive, got 0"),
+    (
+        "embedding_without_episodic",
+        ["novelty=rnd", "episodic_embedding=inverse_dynamics"],
+        r"episodic_embedding=inverse_dynamics is the episodic bonus's embedding.*set episodic=product",
+    ),
 ]
 CONVERT_CASES = [
     (

@@ -19,6 +19,7 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "adventurer_reset_half": "multiroom / ppo + bigan / resettable, 0.5 of resets",
     "rnd_episodic": "multiroom / ppo + rnd x episodic",
     "adventurer_episodic": "multiroom / ppo + bigan x episodic",
+    "adventurer_e3b": "multiroom / ppo + bigan x episodic (E3B's embedding)",
     "adventurer_reset_auto": "multiroom / ppo + bigan / resettable, adaptive share of resets",
     "ensemble": "multiroom / ppo + bigan+rnd",
     "adventurer_eq5": "multiroom / ppo + bigan (Eq. 5)",

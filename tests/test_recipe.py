@@ -492,6 +492,45 @@ def test_an_ensemble_with_the_episodic_bonus_runs_and_checkpoints_its_parts(tmp_
     assert {k.split(".")[1] for k in parts["estimator"] if k.startswith("members.")} == {"bigan", "rnd"}
 
 
+def test_e3b_inverse_dynamics_embedding_trains_and_checkpoints(tmp_path):
+    out = _run(
+        tmp_path,
+        "env=multiroom",
+        "novelty=rnd",
+        "episodic=product",
+        "episodic_embedding=inverse_dynamics",
+        "total_frames=128",
+    )
+    scalars = out / "csv" / "scalars"
+    losses = [
+        float(r.split(",")[1]) for r in (scalars / "episodic" / "loss_inverse_dynamics.csv").read_text().splitlines()
+    ]
+    assert len(losses) == 2 and all(0 < v < 10 for v in losses)  # cross-entropy over MiniGrid's 7 actions
+    parts = load_checkpoint(out / "checkpoint.pt")["parts"]
+    assert any(k.startswith("encoder.") for k in parts["embedding"]) and parts["embedding_optim"]["state"]
+    # resumed, the embedding comes back as it was saved
+    resumed = trainer_module.AdventurerTrainer(
+        parse_overrides(
+            [
+                *TINY,
+                SMALL_NETS,
+                "env=multiroom",
+                "novelty=rnd",
+                "episodic=product",
+                "episodic_embedding=inverse_dynamics",
+                "total_frames=256",
+                f"output_dir={tmp_path / 'again'}",
+                f"resume={out / 'checkpoint.pt'}",
+            ]
+        )
+    )
+    try:
+        for k, v in resumed.embedding.state_dict().items():
+            assert torch.equal(v, parts["embedding"][k]), k
+    finally:
+        resumed.shutdown()
+
+
 def test_an_adaptive_reset_share_runs_and_goes_into_the_checkpoint(tmp_path):
     out = _run(tmp_path, "env=multiroom", "resettable=true", "memory_probability=auto", "total_frames=192")
     share = load_checkpoint(out / "checkpoint.pt")["parts"]["reset_share"]

@@ -46,6 +46,7 @@ GROUPS = {
         "obs_norm_warmup",
         "episodic",
         "episodic_ridge",
+        "episodic_embedding",
         "resettable",
         "memory_size",
         "memory_weighting",
@@ -170,6 +171,10 @@ class PPOConfig:
     the normaliser then takes the combination. none: the global novelty alone"""
     episodic_ridge: float = 0.1
     """lambda of the episodic bonus's ridge ``lambda I`` (E3B: 0.1)"""
+    episodic_embedding: Literal["estimator", "inverse_dynamics"] = "estimator"
+    """what the episodic bonus measures states in: ``estimator``, the estimator's own
+    embedding; ``inverse_dynamics``, E3B's encoder, trained to predict the action between
+    two states (one pass of ``num_minibatches`` minibatches per batch at ``lr``)"""
     resettable: bool = False
     """the resettable premise (Appendix A): start episodes from the most novel
     states of the previous epoch (one epoch = one batch)"""
@@ -235,6 +240,11 @@ class PPOConfig:
             errs.append(
                 f"episodic=product needs non-negative global novelty, and an ensemble ({self.novelty}) scores in "
                 "standard units (negative below its members' means): set episodic=sum"
+            )
+        if self.episodic_embedding != "estimator" and self.episodic == "none":
+            errs.append(
+                f"episodic_embedding={self.episodic_embedding} is the episodic bonus's embedding, and episodic=none "
+                "computes none: set episodic=product (or sum)"
             )
         if not self.episodic_ridge > 0:
             errs.append(f"episodic_ridge must be positive, got {self.episodic_ridge}")

@@ -39,6 +39,8 @@ def _label(run_dir: Path) -> str:
         bonus = "ppo" if novelty == "none" else f"ppo + {novelty}"
         if c.get("episodic", "none") != "none":
             bonus += " x episodic" if c["episodic"] == "product" else " + episodic"
+            if c.get("episodic_embedding", "estimator") == "inverse_dynamics":
+                bonus += " (E3B's embedding)"
         if novelty != "none" and c.get("intrinsic_norm") == "eq5":
             bonus += " (Eq. 5)"
         return f"{c.get('env', '?')} / " + bonus + resets

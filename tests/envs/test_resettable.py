@@ -58,6 +58,53 @@ def test_restore_then_replay_is_exactly_deterministic(name, key):
     assert torch.equal(here[key], td0[key])
 
 
+def _plain_gym(env_id):
+    import gymnasium as gym
+
+    if env_id.startswith("ALE/"):
+        import ale_py
+
+        gym.register_envs(ale_py)
+    else:
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+    return GymEnv(env_id)
+
+
+@pytest.mark.parametrize(
+    "make, key",
+    [
+        (lambda: make_single_env("fetch_pick_and_place", seed=3), "observation"),
+        (lambda: make_single_env("hand_manipulate_block", seed=3), "observation"),
+        (lambda: make_single_env("montezuma", seed=3), "pixels"),
+        (lambda: _plain_gym("FetchPickAndPlace-v4"), "observation"),
+        (lambda: _plain_gym("ALE/MontezumaRevenge-v5"), "pixels"),
+    ],
+    ids=["fetch_factory", "hand_factory", "montezuma_factory", "fetch_gymenv", "montezuma_gymenv"],
+)
+def test_a_restored_env_is_where_the_live_one_was_and_steps_as_it_did(make, key):
+    """The live trajectory from a state and the one replayed from restore(env, snapshot(env)) of that state
+    agree exactly, the observation at the snapshot included. MuJoCo's derived quantities (body and site poses
+    as the last step left them) are part of the snapshot: without them Fetch's replay was off by 5e-4."""
+    env = make()
+    torch.manual_seed(0)
+    warmup = [env.action_spec.rand() for _ in range(12)]
+    actions = [env.action_spec.rand() for _ in range(25)]
+    td = env.reset()
+    for a in warmup:
+        td = step_mdp(env.step(td.set("action", a)))
+    state, here = snapshot(env), td[key].clone()
+    live, live_rewards = _play(env, td, actions, key)
+    back = restore(env, state)
+    assert torch.equal(back[key], here)
+    replay, replay_rewards = _play(env, back, actions, key)
+    assert replay_rewards == live_rewards
+    for t, (a, b) in enumerate(zip(live, replay)):
+        assert torch.equal(a, b), f"step {t}: off by {float((a.double() - b.double()).abs().max()):.3g}"
+    env.close()
+
+
 def test_snapshot_refused_by_another_env_and_unsupported_envs_fail_early():
     mz, grav = make_single_env("montezuma"), make_single_env("gravitar")
     mz.reset(), grav.reset()

@@ -164,24 +164,48 @@ def set_minigrid_state(u, state: dict, *, new_episode: bool) -> None:
     u.step_count = 0 if new_episode else state["step_count"]
 
 
-def mujoco_state(u) -> np.ndarray:
+#: what ``mj_step`` leaves in ``mjData`` beside the state: the poses and velocities as computed at the
+#: start of its last substep, before it integrated (``mj_forward`` after a restore would compute them at
+#: the new positions instead). Code between two steps reads them: Fetch's mocap action starts from the
+#: welded body's ``xpos`` / ``xquat``, the observations read site poses and velocities. Without them a
+#: replay from a restored state differed from the live one by 5e-4 from the first step. (The other
+#: stages, inertias and forces, are recomputed by the next step before anything reads them.)
+MUJOCO_DERIVED = (
+    "xpos", "xquat", "xmat", "xipos", "ximat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat",
+    "subtree_com", "cdof", "cvel", "qacc", "sensordata",
+)  # fmt: skip
+
+
+def mujoco_state(u) -> dict:
     """MuJoCo's full integration state (``mj_getState`` with ``mjSTATE_INTEGRATION``:
     time, qpos, qvel, act, solver warm start, ctrl, applied forces, mocap pos /
-    quat, eq_active, userdata). The warm start and ctrl matter: without them a
-    replay drifts after a few steps."""
+    quat, eq_active, userdata), and the poses and velocities as the last step
+    left them (:data:`MUJOCO_DERIVED`, in one array), so that a restored env
+    steps as the live one did, bit for bit. The warm start and ctrl matter
+    too: without them a replay drifts after a few steps."""
     import mujoco
 
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
     state = np.empty(mujoco.mj_stateSize(u.model, spec))
     mujoco.mj_getState(u.model, u.data, state, spec)
-    return state
+    derived = np.concatenate([getattr(u.data, name).ravel() for name in MUJOCO_DERIVED])
+    return {"integration": state, "derived": derived}
 
 
-def set_mujoco_state(u, state: np.ndarray) -> None:
+def set_mujoco_state(u, state: dict | np.ndarray) -> None:
+    """Restore a :func:`mujoco_state` (a bare integration state, as snapshots kept
+    before the derived quantities were added, is restored and forwarded)."""
     import mujoco
 
-    mujoco.mj_setState(u.model, u.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
-    mujoco.mj_forward(u.model, u.data)
+    integration, derived = (state["integration"], state["derived"]) if isinstance(state, dict) else (state, None)
+    mujoco.mj_setState(u.model, u.data, integration, mujoco.mjtState.mjSTATE_INTEGRATION)
+    mujoco.mj_forward(u.model, u.data)  # every derived quantity the snapshot does not hold, from the state
+    if derived is not None:
+        start = 0
+        for name in MUJOCO_DERIVED:
+            target = getattr(u.data, name)
+            target[...] = derived[start : start + target.size].reshape(target.shape)
+            start += target.size
 
 
 def _chain(g: gym.Env) -> list[gym.Env]:

@@ -1,7 +1,8 @@
 """Novelty estimators behind one protocol: ``score(obs)``, ``loss(obs)``, ``make_estimator(name, shape)``.
 
 Registered names: ``bigan``, ``bigan_lg``, ``bigan_ld``, ``rnd``, ``vae``, ``gaex``; ensembles join them
-with ``+`` (``bigan+rnd``).
+with ``+`` (``bigan+rnd``). E3B's inverse-dynamics embedding (``InverseDynamicsEmbedding``) is the
+episodic bonus's other embedding.
 """
 
 from .base import (
@@ -9,6 +10,7 @@ from .base import (
     NoveltyEstimator,
     NoveltyTrainer,
     RunningObsNorm,
+    check_observations,
     estimator_names,
     is_estimator_name,
     make_estimator,
@@ -17,6 +19,7 @@ from .base import (
 from .bigan import BiGANNovelty
 from .ensemble import EnsembleNovelty
 from .gaex import GAEXNovelty
+from .inverse_dynamics import InverseDynamicsEmbedding, InverseDynamicsLoss
 from .loss import NoveltyLoss
 from .rnd import RNDNovelty
 from .vae import VAENovelty
@@ -25,6 +28,8 @@ __all__ = [
     "BiGANNovelty",
     "EnsembleNovelty",
     "GAEXNovelty",
+    "InverseDynamicsEmbedding",
+    "InverseDynamicsLoss",
     "NonFiniteUpdate",
     "NoveltyLoss",
     "NoveltyEstimator",
@@ -32,6 +37,7 @@ __all__ = [
     "RNDNovelty",
     "RunningObsNorm",
     "VAENovelty",
+    "check_observations",
     "estimator_names",
     "is_estimator_name",
     "make_estimator",

@@ -37,6 +37,7 @@ __all__ = [
     "NoveltyTrainer",
     "RunningObsNorm",
     "make_estimator",
+    "check_observations",
     "register_estimator",
     "estimator_names",
     "familiarity_drop",
@@ -83,6 +84,42 @@ class RunningObsNorm(nn.Module):
             return x
         std = (self.var + self.eps).sqrt()
         return ((x - self.mean) / std).clamp(-self.clip, self.clip)
+
+
+def check_observations(obs: torch.Tensor, shape: tuple[int, ...], *, owner: str) -> None:
+    """Raise a clear error, naming ``owner`` and the fix, for observations that are not ``[..., *shape]``
+    uint8 images or finite floats (float images in [0, 1])."""
+    if not isinstance(obs, torch.Tensor):
+        raise TypeError(f"{owner} expects a torch.Tensor, got {type(obs).__name__}")
+    nd = len(shape)
+    if obs.ndim < nd or tuple(obs.shape[obs.ndim - nd :]) != shape:
+        hint = ""
+        if nd == 3 and obs.ndim >= 3 and tuple(obs.shape[-3:]) == tuple(shape[i] for i in (1, 2, 0)):
+            hint = (
+                ": these look channels-last (H, W, C); put TorchRL's ToTensorImage (or a permute) before the estimator"
+            )
+        elif nd == 3 and obs.ndim >= 3 and tuple(obs.shape[-2:]) == shape[1:] and obs.shape[-3] > shape[0]:
+            c = shape[0]
+            hint = (
+                f": a stack of {obs.shape[-3]} frames where the estimator takes {c}; give it the newest, "
+                f"obs[..., -{c}:, :, :] (NoveltyTransform(last_frames={c}).input_of does this)"
+            )
+        raise ValueError(
+            f"{owner} expects observations of shape [..., {', '.join(map(str, shape))}], got {tuple(obs.shape)}{hint}"
+        )
+    if obs.dtype == torch.uint8:
+        return
+    if not obs.is_floating_point():
+        raise TypeError(f"{owner} expects uint8 images or floating-point observations, got dtype {obs.dtype}")
+    if not torch.isfinite(obs).all():
+        raise ValueError(f"{owner} got non-finite (NaN or Inf) observations")
+    if len(shape) == 3 and obs.numel() and float(obs.amax()) > 1.0 + 1e-3:
+        # the same frames would score differently from their uint8 originals (scaled by 255)
+        raise ValueError(
+            f"{owner} got float images with values up to {float(obs.amax()):.4g}: "
+            "float images must lie in [0, 1] (uint8 frames are scaled by 255 here); "
+            "pass uint8 frames or divide by 255 (TorchRL's ToTensorImage does)"
+        )
 
 
 class NoveltyEstimator(nn.Module):
@@ -211,51 +248,7 @@ class NoveltyEstimator(nn.Module):
     # ------------------------------------------------------------------ input
     def check_obs(self, obs: torch.Tensor) -> None:
         """Raise a clear error for a wrong shape, dtype or non-finite values."""
-        if not isinstance(obs, torch.Tensor):
-            raise TypeError(f"{type(self).__name__} expects a torch.Tensor, got {type(obs).__name__}")
-        nd = len(self.observation_shape)
-        if obs.ndim < nd or tuple(obs.shape[obs.ndim - nd :]) != self.observation_shape:
-            hint = ""
-            if (
-                nd == 3
-                and obs.ndim >= 3
-                and tuple(obs.shape[-3:]) == tuple(self.observation_shape[i] for i in (1, 2, 0))
-            ):
-                hint = (
-                    ": these look channels-last (H, W, C); "
-                    "put TorchRL's ToTensorImage (or a permute) before the estimator"
-                )
-            elif (
-                nd == 3
-                and obs.ndim >= 3
-                and tuple(obs.shape[-2:]) == self.observation_shape[1:]
-                and obs.shape[-3] > self.observation_shape[0]
-            ):
-                c = self.observation_shape[0]
-                hint = (
-                    f": a stack of {obs.shape[-3]} frames where the estimator takes {c}; give it the newest, "
-                    f"obs[..., -{c}:, :, :] (NoveltyTransform(last_frames={c}).input_of does this)"
-                )
-            raise ValueError(
-                f"{type(self).__name__} expects observations of shape "
-                f"[..., {', '.join(map(str, self.observation_shape))}], "
-                f"got {tuple(obs.shape)}{hint}"
-            )
-        if obs.dtype == torch.uint8:
-            return
-        if not obs.is_floating_point():
-            raise TypeError(
-                f"{type(self).__name__} expects uint8 images or floating-point observations, got dtype {obs.dtype}"
-            )
-        if not torch.isfinite(obs).all():
-            raise ValueError(f"{type(self).__name__} got non-finite (NaN or Inf) observations")
-        if self.is_image and obs.numel() and float(obs.amax()) > 1.0 + 1e-3:
-            # the same frames would score differently from their uint8 originals (scaled by 255)
-            raise ValueError(
-                f"{type(self).__name__} got float images with values up to {float(obs.amax()):.4g}: "
-                "float images must lie in [0, 1] (uint8 frames are scaled by 255 here); "
-                "pass uint8 frames or divide by 255 (TorchRL's ToTensorImage does)"
-            )
+        check_observations(obs, self.observation_shape, owner=type(self).__name__)
 
     def preprocess(self, obs: torch.Tensor, *, normalize: bool = True) -> torch.Tensor:
         """Validate, scale uint8 to [0, 1], flatten batch dims, normalise."""

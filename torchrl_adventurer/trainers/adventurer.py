@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 import tqdm
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import ClipPPOLoss
 from torchrl.record.loggers import get_logger
 
@@ -38,12 +38,12 @@ from ..envs import CombinedNovelty, EpisodicNovelty, IntrinsicReturnNorm, Intrin
 from ..envs.factory import make_env, make_single_env, task_spec
 from ..metrics import ExplorationMetrics, Familiarity, ProgressPostfix, advantage_logs, intrinsic_logs
 from ..models import make_models
-from ..novelty import NoveltyTrainer
+from ..novelty import InverseDynamicsEmbedding, InverseDynamicsLoss, NoveltyTrainer
 from ..objectives import DualGAE
 from ..plotting import plot_run_pictures
 from .evaluation import evaluate_policy
 from .novelty import make_novelty, warm_up_normalizer
-from .ppo import ppo_update
+from .ppo import minibatch_update, ppo_update
 
 __all__ = ["AdventurerTrainer", "code_version", "main", "record_start", "train"]
 
@@ -60,7 +60,9 @@ class AdventurerTrainer:
        statistics updated once per batch;
     4. the two-stream advantage A = A_e + beta A_i (:class:`~torchrl_adventurer.objectives.DualGAE`);
     5. PPO epochs over minibatches (TorchRL's ``ClipPPOLoss``);
-    6. the estimator's update on the visited states (Algorithm 1, lines 11-17);
+    6. the estimator's update on the visited states (Algorithm 1, lines 11-17),
+       and E3B's inverse-dynamics embedding's on the transitions
+       (``episodic_embedding=inverse_dynamics``);
     7. the new weights to the collector's workers.
 
     The resettable premise's memory (Appendix A) lives in the envs
@@ -98,11 +100,16 @@ class AdventurerTrainer:
         models = make_models(spec_env.observation_spec, spec_env.action_spec, image_key=image_key)
         self.actor, self.critic, loss_critic = (m.to(cfg.device) for m in models)
         self.novelty = novelty = make_novelty(cfg.novelty, spec_env.observation_spec, task, **cfg.estimator_kwargs())
+        action_spec = spec_env.action_spec
         spec_env.close()
-        self.episodic = self.combined = None
-        if novelty and cfg.episodic != "none":  # E3B's bonus on the estimator's embedding, times (or plus) B(s)
+        self.episodic = self.combined = self.embedding = None
+        if novelty and cfg.episodic != "none":  # E3B's bonus on an embedding, times (or plus) B(s)
+            phi = novelty.estimator  # its own embedding (the BiGAN's E(s), RND's predictor output)
+            if cfg.episodic_embedding == "inverse_dynamics":  # E3B's, trained below on the batches' transitions
+                phi = self.embedding = InverseDynamicsEmbedding(novelty.estimator.observation_shape, action_spec)
+                phi.to(cfg.device)
             self.episodic = EpisodicNovelty(
-                novelty.estimator, in_keys=novelty.in_keys, ridge=cfg.episodic_ridge, last_frames=novelty.last_frames
+                phi, in_keys=novelty.in_keys, ridge=cfg.episodic_ridge, last_frames=novelty.last_frames
             )
             self.combined = CombinedNovelty(mode=cfg.episodic)
         signal = K.COMBINED_NOVELTY if self.episodic else K.NOVELTY  # what the normaliser turns into r_i
@@ -138,6 +145,9 @@ class AdventurerTrainer:
             if novelty
             else None
         )
+        if self.embedding is not None:
+            self.embedding_loss = InverseDynamicsLoss(self.embedding)
+            self.embedding_optim = torch.optim.Adam(self.embedding.parameters(), lr=cfg.lr, eps=1e-5)
         self.metrics, self.familiarity = ExplorationMetrics(), Familiarity()
 
         # checkpoints: the stateful parts, and what a checkpoint must come from to resume this run
@@ -149,6 +159,7 @@ class AdventurerTrainer:
             metrics=self.metrics,
             **(dict(estimator=novelty.estimator, novelty_optim=self.estimator_trainer) if novelty else {}),
             **(dict(combined_novelty=self.combined) if self.combined is not None else {}),
+            **(dict(embedding=self.embedding, embedding_optim=self.embedding_optim) if self.embedding else {}),
         )
         shape = list(novelty.estimator.observation_shape) if novelty else None
         run = dict(env=cfg.env, novelty=cfg.novelty, observation_shape=shape)
@@ -253,8 +264,31 @@ class AdventurerTrainer:
             self.familiarity.trained(self.estimator_trainer.trained_scores)
             est_logs.update(novelty.estimator.diagnostics(states[:512]))
             logs.update({f"novelty/{k}": v for k, v in est_logs.items()})
+        if self.embedding is not None:
+            logs.update({f"episodic/{k}": v for k, v in self._embedding_update(batch).items()})
         self.collector.update_policy_weights_()
         return logs
+
+    def _embedding_update(self, batch: TensorDictBase) -> dict[str, float]:
+        """One pass of E3B's inverse-dynamics loss over the batch's transitions, in
+        ``num_minibatches`` minibatches, on what the estimator sees of each observation."""
+        key, frames = self.novelty.in_keys[0], self.novelty.last_frames
+        obs, nxt = batch.get(key), batch.get(("next", *((key,) if isinstance(key, str) else key)))
+        if frames is not None:
+            obs, nxt = obs[..., -frames:, :, :], nxt[..., -frames:, :, :]
+        transitions = TensorDict(
+            {K.OBSERVATION: obs, "action": batch.get("action"), "next": {K.OBSERVATION: nxt}}, batch.batch_size
+        )
+        self.embedding.update_normalizer(nxt)
+        return minibatch_update(
+            self.embedding_loss,
+            self.embedding_optim,
+            transitions,
+            epochs=1,
+            minibatches=self.cfg.num_minibatches,
+            max_grad_norm=self.cfg.max_grad_norm,
+            logs=("loss_inverse_dynamics", "accuracy"),
+        )
 
     def train(self) -> Path:
         """Run to ``total_frames`` (or a stop signal), checkpoint, draw the run's pictures; returns the output folder.

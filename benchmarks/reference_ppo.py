@@ -1,0 +1,230 @@
+"""Our PPO beside a reference PPO (stable-baselines3's) on goal-based MuJoCo tasks, same budget and seeds.
+
+    bash benchmarks/reference_ppo_venv.sh                      # .venv-sb3: stable-baselines3 2.9.2, its own venv
+    .venv-sb3/bin/python benchmarks/reference_ppo.py sb3 --env FetchReach-v4 --frames 200000 --seeds 0 1 2 \\
+        --out runs/reference_ppo
+    .venv/bin/python benchmarks/reference_ppo.py ours --env FetchReach-v4 --frames 200000 --seeds 0 1 2 \\
+        --out runs/reference_ppo
+    .venv/bin/python benchmarks/reference_ppo.py compare --env FetchReach-v4 --root runs/reference_ppo \\
+        --json results/reference_ppo/fetch_reach.json
+
+stable-baselines3 is not part of the project: the ``sb3`` command runs in its own venv and imports
+nothing of this package (none of its code is here). Its PPO runs with its documented defaults for
+continuous control (``PPO("MlpPolicy")``: 10 epochs of minibatches of 64, lr 3e-4, gamma 0.99, GAE
+0.95, clip 0.2) on 8 envs x 256 steps (2,048 steps an update, its default batch), observations and
+rewards normalised by ``VecNormalize`` (RL Zoo's setting for MuJoCo tasks), the env's sparse reward
+and the same flat observation as ours (``observation``, ``desired_goal``, ``achieved_goal``
+concatenated). Each finished episode's ``is_success`` is logged with the step count. Ours runs the
+recipe with ``novelty=none`` and the task's defaults; its ``train/success_rate`` is read from the
+run's CSV. ``compare`` bins both into ``--bin`` frame windows and reports the IQM over seeds
+[95 % bootstrap CI] per window, and the last window's per-seed values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+KEYS = ("observation", "desired_goal", "achieved_goal")
+SB3_SETTINGS = {"n_envs": 8, "n_steps": 256, "normalize": "VecNormalize(norm_obs=True, norm_reward=True)"}
+
+
+def run_sb3(env_id: str, frames: int, seed: int, out: Path) -> Path:
+    import gymnasium as gym
+    import gymnasium_robotics
+    import numpy as np
+    import stable_baselines3
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    gym.register_envs(gymnasium_robotics)
+
+    class Flat(gym.ObservationWrapper):
+        def __init__(self, env):
+            super().__init__(env)
+            dim = sum(int(np.prod(env.observation_space[k].shape)) for k in KEYS)
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
+
+        def observation(self, obs):
+            return np.concatenate([np.asarray(obs[k], np.float32).ravel() for k in KEYS])
+
+    class Successes(BaseCallback):
+        def __init__(self, path: Path):
+            super().__init__()
+            self.file = path.open("w", newline="")
+            self.writer = csv.writer(self.file)
+
+        def _on_step(self) -> bool:
+            for done, info in zip(self.locals["dones"], self.locals["infos"]):
+                if done:
+                    self.writer.writerow([self.num_timesteps, float(info.get("is_success", 0.0))])
+            return True
+
+        def _on_training_end(self) -> None:
+            self.file.close()
+
+    torch.set_num_threads(1)
+    dest = out / "sb3" / f"seed{seed}"
+    dest.mkdir(parents=True, exist_ok=True)
+    venv = VecNormalize(
+        make_vec_env(lambda: Flat(gym.make(env_id)), n_envs=SB3_SETTINGS["n_envs"], seed=seed),
+        norm_obs=True,
+        norm_reward=True,
+    )
+    model = PPO("MlpPolicy", venv, n_steps=SB3_SETTINGS["n_steps"], seed=seed, device="cpu", verbose=0)
+    model.learn(total_timesteps=frames, callback=Successes(dest / "episodes.csv"))
+    info = {
+        "env": env_id,
+        "frames": frames,
+        "seed": seed,
+        "stable_baselines3": stable_baselines3.__version__,
+        "torch": torch.__version__,
+        "settings": {
+            **SB3_SETTINGS,
+            **{k: getattr(model, k) for k in ("batch_size", "n_epochs", "gamma", "gae_lambda", "ent_coef")},
+            "learning_rate": float(model.learning_rate),
+            "clip_range": float(model.clip_range(1.0)),
+        },
+    }
+    (dest / "run.json").write_text(json.dumps(info, indent=2))
+    return dest
+
+
+def run_ours(env_id: str, frames: int, seed: int, out: Path, extra: list[str]) -> Path:
+    dest = out / "ours" / f"seed{seed}"
+    cmd = [
+        sys.executable,
+        str(ROOT / "recipes" / "ppo_adventurer.py"),
+        f"env={env_id}",
+        "novelty=none",
+        f"seed={seed}",
+        f"total_frames={frames}",
+        "eval_every=0",
+        "progress=false",
+        f"output_dir={dest}",
+        *extra,
+    ]
+    subprocess.run(cmd, check=True, cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    return dest
+
+
+def _episodes_sb3(run: Path) -> list[tuple[int, float]]:
+    with (run / "episodes.csv").open() as f:
+        return [(int(a), float(b)) for a, b in csv.reader(f)]
+
+
+def _batches_ours(run: Path) -> list[tuple[int, float]]:
+    with (run / "csv" / "scalars" / "train" / "success_rate.csv").open() as f:
+        return [(int(float(a)), float(b)) for a, b in csv.reader(f)]
+
+
+def _binned(points: list[tuple[int, float]], width: int, frames: int) -> list[float | None]:
+    bins: list[list[float]] = [[] for _ in range(-(-frames // width))]
+    for step, value in points:
+        bins[min(max(step - 1, 0) // width, len(bins) - 1)].append(value)
+    return [sum(b) / len(b) if b else None for b in bins]
+
+
+def compare(env_id: str, root: Path, width: int, out_json: Path) -> dict:
+    import numpy as np
+    import torch
+    from torchrl.collectors import bootstrap_estimate
+
+    def iqm_ci(values) -> list[float]:
+        est = bootstrap_estimate(
+            torch.tensor(values, dtype=torch.float64), statistic="iqm", generator=torch.Generator().manual_seed(0)
+        )
+        return [float(est["estimate"]), float(est["ci_low"]), float(est["ci_high"])]
+
+    frames = None
+    curves = {}
+    for arm, read in (("sb3", _episodes_sb3), ("ours", _batches_ours)):
+        runs = sorted((root / arm).glob("seed*"))
+        if not runs:
+            raise SystemExit(f"no {arm} runs under {root / arm}: run `reference_ppo.py {arm}` first")
+        points = {r.name: read(r) for r in runs}
+        frames = frames or max(p[-1][0] for p in points.values())
+        curves[arm] = {name: _binned(p, width, frames) for name, p in points.items()}
+    report = {"env": env_id, "frames": frames, "bin": width, "arms": {}}
+    for arm, seeds in curves.items():
+        matrix = np.array([[np.nan if v is None else v for v in c] for c in seeds.values()], dtype=float)
+        per_bin = [iqm_ci(col[~np.isnan(col)]) if (~np.isnan(col)).any() else None for col in matrix.T]
+        report["arms"][arm] = {
+            "seeds": list(seeds),
+            "iqm_ci": per_bin,
+            "last_bin_per_seed": [None if np.isnan(v) else float(v) for v in matrix[:, -1]],
+        }
+    if (root / "sb3").is_dir():
+        first = next((root / "sb3").glob("seed*/run.json"), None)
+        if first is not None:
+            report["sb3_settings"] = json.loads(first.read_text())
+    out_json.parent.mkdir(parents=True, exist_ok=True)
+    out_json.write_text(json.dumps(report, indent=2))
+    _plot(report, out_json.with_suffix(".png"))
+    return report
+
+
+def _plot(report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    width = report["bin"]
+    for arm, label in (("ours", "ours (PPO, novelty=none)"), ("sb3", "stable-baselines3 PPO")):
+        rows = report["arms"][arm]["iqm_ci"]
+        xs = [(i + 1) * width for i, r in enumerate(rows) if r is not None]
+        mid = [r[0] for r in rows if r is not None]
+        lo = [r[1] for r in rows if r is not None]
+        hi = [r[2] for r in rows if r is not None]
+        ax.plot(xs, mid, label=f"{label}, {len(report['arms'][arm]['seeds'])} seeds")
+        ax.fill_between(xs, lo, hi, alpha=0.25)
+    ax.set_xlabel("frames")
+    ax.set_ylabel("training success (IQM, 95 % CI)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(f"{report['env']}, sparse reward", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    for name in ("sb3", "ours"):
+        r = sub.add_parser(name)
+        r.add_argument("--env", required=True)
+        r.add_argument("--frames", type=int, required=True)
+        r.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+        r.add_argument("--out", type=Path, default=ROOT / "runs" / "reference_ppo")
+        r.add_argument("extra", nargs="*", help="ours: recipe overrides (key=value)")
+    c = sub.add_parser("compare")
+    c.add_argument("--env", required=True)
+    c.add_argument("--root", type=Path, required=True)
+    c.add_argument("--bin", type=int, default=20_000)
+    c.add_argument("--json", type=Path, required=True)
+    args = p.parse_args(argv)
+    if args.cmd == "compare":
+        print(json.dumps(compare(args.env, args.root, args.bin, args.json)["arms"], indent=1))
+        return
+    for seed in args.seeds:
+        out = args.out / args.env
+        if args.cmd == "sb3":
+            run_sb3(args.env, args.frames, seed, out)
+        else:
+            run_ours(args.env, args.frames, seed, out, args.extra)
+
+
+if __name__ == "__main__":
+    main()
