@@ -134,6 +134,32 @@ def _binned(points: list[tuple[int, float]], width: int, frames: int) -> list[fl
     return [sum(b) / len(b) if b else None for b in bins]
 
 
+def _plot(report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    width = report["bin"]
+    for arm, label in (("ours", "ours (PPO, novelty=none)"), ("sb3", "stable-baselines3 PPO")):
+        rows = report["arms"][arm]["iqm_ci"]
+        xs = [(i + 1) * width for i, r in enumerate(rows) if r is not None]
+        mid = [r[0] for r in rows if r is not None]
+        lo = [r[1] for r in rows if r is not None]
+        hi = [r[2] for r in rows if r is not None]
+        ax.plot(xs, mid, label=f"{label}, {len(report['arms'][arm]['seeds'])} seeds")
+        ax.fill_between(xs, lo, hi, alpha=0.25)
+    ax.set_xlabel("frames")
+    ax.set_ylabel("training success (IQM, 95 % CI)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(f"{report['env']}, sparse reward", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def compare(env_id: str, root: Path, width: int, out_json: Path) -> dict:
     import numpy as np
     import torch
@@ -171,32 +197,6 @@ def compare(env_id: str, root: Path, width: int, out_json: Path) -> dict:
     out_json.write_text(json.dumps(report, indent=2))
     _plot(report, out_json.with_suffix(".png"))
     return report
-
-
-def _plot(report: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    width = report["bin"]
-    for arm, label in (("ours", "ours (PPO, novelty=none)"), ("sb3", "stable-baselines3 PPO")):
-        rows = report["arms"][arm]["iqm_ci"]
-        xs = [(i + 1) * width for i, r in enumerate(rows) if r is not None]
-        mid = [r[0] for r in rows if r is not None]
-        lo = [r[1] for r in rows if r is not None]
-        hi = [r[2] for r in rows if r is not None]
-        ax.plot(xs, mid, label=f"{label}, {len(report['arms'][arm]['seeds'])} seeds")
-        ax.fill_between(xs, lo, hi, alpha=0.25)
-    ax.set_xlabel("frames")
-    ax.set_ylabel("training success (IQM, 95 % CI)")
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_title(f"{report['env']}, sparse reward", fontsize=9)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> None:
