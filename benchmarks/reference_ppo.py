@@ -5,6 +5,7 @@
         --out runs/reference_ppo
     .venv/bin/python benchmarks/reference_ppo.py ours --env FetchReach-v4 --frames 200000 --seeds 0 1 2 \\
         --out runs/reference_ppo
+    .venv/bin/python benchmarks/reference_ppo.py random --env FetchReach-v4 --episodes 200   # the floor
     .venv/bin/python benchmarks/reference_ppo.py compare --env FetchReach-v4 --root runs/reference_ppo \\
         --json results/reference_ppo/fetch_reach.json
 
@@ -99,6 +100,27 @@ def run_sb3(env_id: str, frames: int, seed: int, out: Path) -> Path:
     return dest
 
 
+def random_success(env_id: str, episodes: int, seed: int = 0) -> float:
+    """The share of episodes uniform-random actions succeed in (``info["is_success"]`` at the episode's end)."""
+    import gymnasium as gym
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+    env = gym.make(env_id)
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    wins = 0
+    for _ in range(episodes):
+        env.reset()
+        done, info = False, {}
+        while not done:
+            _, _, terminated, truncated, info = env.step(env.action_space.sample())
+            done = terminated or truncated
+        wins += bool(info.get("is_success", 0.0))
+    env.close()
+    return wins / episodes
+
+
 def run_ours(env_id: str, frames: int, seed: int, out: Path, extra: list[str]) -> Path:
     dest = out / "ours" / f"seed{seed}"
     cmd = [
@@ -144,11 +166,12 @@ def _plot(report: dict, path: Path) -> None:
     width = report["bin"]
     for arm, label in (("ours", "ours (PPO, novelty=none)"), ("sb3", "stable-baselines3 PPO")):
         rows = report["arms"][arm]["iqm_ci"]
-        xs = [(i + 1) * width for i, r in enumerate(rows) if r is not None]
+        xs = [min((i + 1) * width, report["frames"]) for i, r in enumerate(rows) if r is not None]
         mid = [r[0] for r in rows if r is not None]
         lo = [r[1] for r in rows if r is not None]
         hi = [r[2] for r in rows if r is not None]
-        ax.plot(xs, mid, label=f"{label}, {len(report['arms'][arm]['seeds'])} seeds")
+        n = len(report["arms"][arm]["seeds"])
+        ax.plot(xs, mid, label=f"{label}, {n} seed{'s' if n > 1 else ''}")
         ax.fill_between(xs, lo, hi, alpha=0.25)
     ax.set_xlabel("frames")
     ax.set_ylabel("training success (IQM, 95 % CI)")
@@ -171,15 +194,14 @@ def compare(env_id: str, root: Path, width: int, out_json: Path) -> dict:
         )
         return [float(est["estimate"]), float(est["ci_low"]), float(est["ci_high"])]
 
-    frames = None
-    curves = {}
+    points = {}
     for arm, read in (("sb3", _episodes_sb3), ("ours", _batches_ours)):
         runs = sorted((root / arm).glob("seed*"))
         if not runs:
             raise SystemExit(f"no {arm} runs under {root / arm}: run `reference_ppo.py {arm}` first")
-        points = {r.name: read(r) for r in runs}
-        frames = frames or max(p[-1][0] for p in points.values())
-        curves[arm] = {name: _binned(p, width, frames) for name, p in points.items()}
+        points[arm] = {r.name: read(r) for r in runs}
+    frames = max(p[-1][0] for runs in points.values() for p in runs.values())  # both arms on one grid of windows
+    curves = {arm: {name: _binned(p, width, frames) for name, p in runs.items()} for arm, runs in points.items()}
     report = {"env": env_id, "frames": frames, "bin": width, "arms": {}}
     for arm, seeds in curves.items():
         matrix = np.array([[np.nan if v is None else v for v in c] for c in seeds.values()], dtype=float)
@@ -209,12 +231,20 @@ def main(argv: list[str] | None = None) -> None:
         r.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
         r.add_argument("--out", type=Path, default=ROOT / "runs" / "reference_ppo")
         r.add_argument("extra", nargs="*", help="ours: recipe overrides (key=value)")
+    rnd = sub.add_parser("random")
+    rnd.add_argument("--env", required=True)
+    rnd.add_argument("--episodes", type=int, default=200)
     c = sub.add_parser("compare")
     c.add_argument("--env", required=True)
     c.add_argument("--root", type=Path, required=True)
     c.add_argument("--bin", type=int, default=20_000)
     c.add_argument("--json", type=Path, required=True)
     args = p.parse_args(argv)
+    if args.cmd == "random":
+        print(
+            json.dumps({"env": args.env, "episodes": args.episodes, "success": random_success(args.env, args.episodes)})
+        )
+        return
     if args.cmd == "compare":
         print(json.dumps(compare(args.env, args.root, args.bin, args.json)["arms"], indent=1))
         return

@@ -1,0 +1,41 @@
+"""benchmarks/reference_ppo.py: the binning and the comparison of the two PPOs' success curves."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ref():
+    spec = importlib.util.spec_from_file_location("reference_ppo", ROOT / "benchmarks" / "reference_ppo.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_episodes_fall_in_the_window_their_step_ends_in(ref):
+    points = [(1, 0.0), (10, 1.0), (11, 1.0), (20, 0.0), (25, 1.0)]
+    assert ref._binned(points, 10, 30) == [0.5, 0.5, 1.0]
+    assert ref._binned([(5, 1.0)], 10, 30) == [1.0, None, None]  # an empty window is None, not 0
+
+
+def test_compare_reads_both_kinds_of_run_and_reports_per_window_iqm(ref, tmp_path):
+    for seed, wins in ((0, [0, 1]), (1, [1, 1])):
+        sb3 = tmp_path / "sb3" / f"seed{seed}"
+        sb3.mkdir(parents=True)
+        (sb3 / "episodes.csv").write_text(f"5,{wins[0]}\n15,{wins[1]}\n")
+        ours = tmp_path / "ours" / f"seed{seed}" / "csv" / "scalars" / "train"
+        ours.mkdir(parents=True)
+        (ours / "success_rate.csv").write_text(f"10,{wins[0] / 2}\n20,{wins[1] / 2}\n")
+    report = ref.compare("FetchReach-v4", tmp_path, 10, tmp_path / "out.json")
+    assert report["frames"] == 20
+    assert [r[0] for r in report["arms"]["sb3"]["iqm_ci"]] == [0.5, 1.0]
+    assert [r[0] for r in report["arms"]["ours"]["iqm_ci"]] == [0.25, 0.5]
+    assert report["arms"]["ours"]["last_bin_per_seed"] == [0.5, 0.5]
+    assert json.loads((tmp_path / "out.json").read_text())["bin"] == 10 and (tmp_path / "out.png").is_file()
+    with pytest.raises(SystemExit, match="no sb3 runs"):
+        ref.compare("FetchReach-v4", tmp_path / "empty", 10, tmp_path / "x.json")
