@@ -84,6 +84,11 @@ VALIDATE_CASES = [
     ("episodic_product_ensemble", ["novelty=bigan+rnd", "episodic=product"], r"needs non-negative.*set episodic=sum"),
     ("episodic_ridge", ["episodic_ridge=0"], r"episodic_ridge must be positive, got 0"),
     (
+        "policy_obs_norm_on_images",
+        ["env=multiroom", "policy_obs_norm=true"],
+        r"policy_obs_norm normalises vector observations, and multiroom gives images",
+    ),
+    (
         "embedding_without_episodic",
         ["novelty=rnd", "episodic_embedding=inverse_dynamics"],
         r"episodic_embedding=inverse_dynamics is the episodic bonus's embedding.*set episodic=product",

@@ -53,3 +53,29 @@ def test_robotics_models_have_separate_critic():
     env.close()
     assert models.loss_critic is models.critic
     assert not set(map(id, models.actor.parameters())) & set(map(id, models.critic.parameters()))
+
+
+def test_policy_obs_norm_is_one_normaliser_that_actor_and_critic_share():
+    from torchrl_adventurer.models import observation_norms
+
+    env = make_env("fetch_pick_and_place", seed=0)
+    models = make_models(env.observation_spec, env.action_spec, image_key=None, obs_norm=True)
+    torch.manual_seed(0)
+    td = env.rollout(40)
+    env.close()
+    (norm,) = observation_norms(models.actor)
+    assert observation_norms(models.critic) == [norm]
+    obs = td["observation"]
+    before = models.critic(td.clone())["state_value"]
+    norm.update(obs)
+    # what the MLPs now see: each feature standardised by the batch's own statistics, clipped to +-5
+    want = ((obs - obs.mean(0)) / (obs.var(0, unbiased=False) + 1e-8).sqrt()).clamp(-5, 5)
+    moving = obs.std(0) > 1e-3
+    assert moving.sum() >= 3 and torch.allclose(norm(obs)[:, moving], want[:, moving], atol=1e-3)
+    after = models.critic(td.clone())["state_value"]
+    assert not torch.allclose(before, after)  # the critic reads the normalised observation
+    # the statistics go with the weights: a state_dict round trip carries them to a fresh copy
+    fresh = make_models(env.observation_spec, env.action_spec, image_key=None, obs_norm=True)
+    fresh.critic.load_state_dict(models.critic.state_dict())
+    assert torch.equal(fresh.critic(td.clone())["state_value"], after)
+    assert observation_norms(make_models(env.observation_spec, env.action_spec, image_key=None).actor) == []

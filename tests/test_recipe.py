@@ -535,3 +535,24 @@ def test_an_adaptive_reset_share_runs_and_goes_into_the_checkpoint(tmp_path):
     out = _run(tmp_path, "env=multiroom", "resettable=true", "memory_probability=auto", "total_frames=192")
     share = load_checkpoint(out / "checkpoint.pt")["parts"]["reset_share"]
     assert 0.1 <= share["probability"] <= 0.9 and share["probability"] != 0.5  # two epochs ended: it moved
+
+
+def test_policy_obs_norm_folds_each_batch_in_after_the_update(tmp_path):
+    from torchrl_adventurer.models import observation_norms
+
+    trainer = trainer_module.AdventurerTrainer(
+        parse_overrides(
+            [*TINY, "env=fetch_pick_and_place", "policy_obs_norm=true", "total_frames=128", f"output_dir={tmp_path}"]
+        )
+    )
+    try:
+        (norm,) = observation_norms(trainer.actor)
+        batches = []
+        for batch in trainer.collector:
+            assert int(norm.count) == 64 * len(batches)  # collected with the statistics of the batches before
+            trainer.learn(batch)
+            batches.append(batch["observation"].reshape(-1, batch["observation"].shape[-1]))
+        seen = torch.cat(batches)
+        assert int(norm.count) == 128 and torch.allclose(norm.mean, seen.mean(0), atol=1e-5)
+    finally:
+        trainer.shutdown()

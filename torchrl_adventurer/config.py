@@ -62,6 +62,7 @@ GROUPS = {
         "entropy_coef",
         "critic_coef",
         "max_grad_norm",
+        "policy_obs_norm",
     ),
     "logging": ("output_dir", "logger", "progress", "eval_every", "eval_max_steps", "checkpoint_every", "resume"),
 }
@@ -199,6 +200,9 @@ class PPOConfig:
     entropy_coef: float = 0.01
     critic_coef: float = 0.5
     max_grad_norm: float = 0.5
+    policy_obs_norm: bool = False
+    """vector observations (robotics): the policy and the critic normalise the observation
+    per feature by running statistics, folded in after each update (SB3's ``VecNormalize``)"""
     # ---- logging, evaluation, checkpoints
     output_dir: str = "runs/adventurer"
     logger: Literal["csv", "tensorboard", "wandb"] = "csv"
@@ -223,8 +227,9 @@ class PPOConfig:
 
         errs = []
         try:
-            task_spec(self.env)  # a short name, or an ALE/..., Fetch..., Hand... or MiniGrid-... id
+            task = task_spec(self.env)  # a short name, or an ALE/..., Fetch..., Hand... or MiniGrid-... id
         except ValueError:
+            task = None
             errs.append(
                 f"env={self.env!r} is not one of {', '.join(ENV_NAMES)}, nor an ALE/..., Fetch..., Hand... or "
                 "MiniGrid-... id"
@@ -288,6 +293,11 @@ class PPOConfig:
             errs.append(
                 "intrinsic_norm_decay must lie in (0, 1), or be none (all-time statistics), "
                 f"got {self.intrinsic_norm_decay}"
+            )
+        if self.policy_obs_norm and task is not None and task.image:
+            errs.append(
+                f"policy_obs_norm normalises vector observations, and {self.env} gives images (the conv trunk "
+                "scales them by 255): set policy_obs_norm=false"
             )
         if self.obs_norm_warmup < 0:
             errs.append(f"obs_norm_warmup must be >= 0, got {self.obs_norm_warmup}")

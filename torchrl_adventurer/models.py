@@ -13,9 +13,10 @@ from torch.distributions import Categorical
 from torchrl.data import Composite, OneHot
 from torchrl.modules import ActorValueOperator, OneHotCategorical, ProbabilisticActor, TanhNormal
 
+from .novelty.base import RunningObsNorm
 from .novelty.networks import conv_layers, conv_shapes
 
-__all__ = ["ActorCritic", "DualValueHead", "ImageTrunk", "make_dual_critic", "make_models"]
+__all__ = ["ActorCritic", "DualValueHead", "ImageTrunk", "make_dual_critic", "make_models", "observation_norms"]
 
 
 class DualValueHead(nn.Module):
@@ -112,7 +113,12 @@ class ActorCritic(NamedTuple):
 
 
 def make_models(
-    observation_spec: Composite, action_spec, *, image_key: NestedKey | None = None, hidden: int = 256
+    observation_spec: Composite,
+    action_spec,
+    *,
+    image_key: NestedKey | None = None,
+    hidden: int = 256,
+    obs_norm: bool = False,
 ) -> ActorCritic:
     """Returns ``ActorCritic(actor, critic, loss_critic)``. The critic writes
     ``state_value_ext``, ``state_value_int`` and ``state_value`` (both, for ``ClipPPOLoss``).
@@ -120,7 +126,11 @@ def make_models(
     ``image_key`` set (Atari, MiniGrid: ``"pixels"``): a shared conv trunk
     (:class:`ImageTrunk`, ``ActorValueOperator``) on that image, a categorical
     policy (one-hot actions for a ``OneHot`` action spec, indices otherwise). ``None`` (robotics): separate tanh MLPs
-    on ``"observation"``, a TanhNormal policy over the [-1, 1] actions.
+    on ``"observation"``, a TanhNormal policy over the [-1, 1] actions; with
+    ``obs_norm``, both MLPs first normalise the observation per feature by one
+    shared :class:`~torchrl_adventurer.novelty.RunningObsNorm` (clipped to
+    +-5, as SB3's ``VecNormalize``), whose statistics the trainer folds each
+    batch into after its update (:func:`observation_norms` finds it).
 
         >>> from torchrl.objectives import ClipPPOLoss
         >>> from torchrl_adventurer.envs.factory import make_env
@@ -146,7 +156,9 @@ def make_models(
         return ActorCritic(avo.get_policy_operator(), avo.get_value_operator(), value_head)
     obs_dim = observation_spec["observation"].shape[-1]
     act_dim = action_spec.shape[-1]
+    norm = [RunningObsNorm((obs_dim,), eps=1e-8)] if obs_norm else []  # one instance: actor and critic share it
     actor_net = nn.Sequential(
+        *norm,
         nn.Linear(obs_dim, hidden),
         nn.Tanh(),
         nn.Linear(hidden, hidden),
@@ -163,6 +175,7 @@ def make_models(
         return_log_prob=True,
     )
     critic_net = nn.Sequential(
+        *norm,
         nn.Linear(obs_dim, hidden),
         nn.Tanh(),
         nn.Linear(hidden, hidden),
@@ -171,3 +184,12 @@ def make_models(
     )
     critic = make_dual_critic(critic_net, in_keys=["observation"])
     return ActorCritic(actor, critic, critic)
+
+
+def observation_norms(module: nn.Module) -> list[RunningObsNorm]:
+    """The observation normalisers inside ``module`` (``make_models(..., obs_norm=True)``), each once."""
+    seen: dict[int, RunningObsNorm] = {}
+    for m in module.modules():
+        if isinstance(m, RunningObsNorm):
+            seen.setdefault(id(m), m)
+    return list(seen.values())

@@ -37,7 +37,7 @@ from ..config import PPOConfig, parse_cli, parse_overrides
 from ..envs import CombinedNovelty, EpisodicNovelty, IntrinsicReturnNorm, IntrinsicRewardNorm, replace_nonfinite_novelty
 from ..envs.factory import make_env, make_single_env, task_spec
 from ..metrics import ExplorationMetrics, Familiarity, ProgressPostfix, advantage_logs, intrinsic_logs
-from ..models import make_models
+from ..models import make_models, observation_norms
 from ..novelty import InverseDynamicsEmbedding, InverseDynamicsLoss, NoveltyTrainer
 from ..objectives import DualGAE
 from ..plotting import plot_run_pictures
@@ -97,8 +97,11 @@ class AdventurerTrainer:
         # env -> models -> novelty transform and intrinsic-reward normaliser
         spec_env = make_env(cfg.env, seed=cfg.seed, **env_kwargs)
         image_key = task.obs_key if task.image else None
-        models = make_models(spec_env.observation_spec, spec_env.action_spec, image_key=image_key)
+        models = make_models(
+            spec_env.observation_spec, spec_env.action_spec, image_key=image_key, obs_norm=cfg.policy_obs_norm
+        )
         self.actor, self.critic, loss_critic = (m.to(cfg.device) for m in models)
+        self.obs_norms = observation_norms(self.actor)  # policy_obs_norm: folded in after each update
         self.novelty = novelty = make_novelty(cfg.novelty, spec_env.observation_spec, task, **cfg.estimator_kwargs())
         action_spec = spec_env.action_spec
         spec_env.close()
@@ -256,6 +259,8 @@ class AdventurerTrainer:
             max_grad_norm=cfg.max_grad_norm,
         )
         logs.update({f"train/{k}": v for k, v in ppo.items()})
+        for norm in self.obs_norms:  # after the update: the batch was collected and trained on with the old ones
+            norm.update(batch.get(K.OBSERVATION))
         if novelty:  # estimator update on the visited states (Algorithm 1, lines 11-17)
             states = novelty.visited_states(batch)
             est_logs = self.estimator_trainer.update(
