@@ -210,7 +210,12 @@ class EnvSnapshot(Transform):
         env.reset(td.update({"restore_state": state, "restore": torch.ones(1, dtype=torch.bool)}))
 
     It costs one snapshot per env per step (this package's Montezuma stack,
-    about 43 kB; a raw ALE RGB screen, 115 kB), which is why it is opt-in.
+    about 43 kB; a raw ALE RGB screen, 115 kB; FetchPickAndPlace, 16 kB), and
+    a rollout kept whole stores ``env_state`` and the empty ``restore_state``
+    beside each observation: ``capacity`` bytes each per step.
+    :class:`ResetToNovelState` drops them before a collector stores anything,
+    so the resettable premise costs the snapshots only; this is why it is
+    opt-in.
 
     Keyword Args:
         capacity: bytes reserved per env state, the same in every worker.
