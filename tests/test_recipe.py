@@ -556,3 +556,25 @@ def test_policy_obs_norm_folds_each_batch_in_after_the_update(tmp_path):
         assert int(norm.count) == 128 and torch.allclose(norm.mean, seen.mean(0), atol=1e-5)
     finally:
         trainer.shutdown()
+
+
+def test_policy_obs_norm_statistics_reach_the_multi_collectors_workers():
+    """The normaliser's statistics are buffers of the policy: the weight sync carries them, so each batch from
+    the worker processes was collected with the learner's latest statistics."""
+    from torchrl_adventurer.models import observation_norms
+
+    env = make_env("fetch_pick_and_place")
+    actor = make_models(env.observation_spec, env.action_spec, image_key=None, obs_norm=True).actor
+    env.close()
+    (norm,) = observation_norms(actor)
+    env_fn = functools.partial(make_worker_env, name="fetch_pick_and_place", num_envs=1)
+    collector = make_collector(env_fn, actor, frames_per_batch=64, total_frames=128, num_workers=2)
+    try:
+        for i, batch in enumerate(collector):  # noqa: B007 (i is checked after the loop)
+            torch.testing.assert_close(batch["action_log_prob"], _log_prob(actor, batch), rtol=1e-4, atol=1e-4)
+            norm.update(batch["observation"])  # what the trainer does after each PPO update
+            assert not torch.allclose(batch["action_log_prob"], _log_prob(actor, batch), atol=1e-3)
+            collector.update_policy_weights_()
+    finally:
+        collector.shutdown()
+    assert i == 1 and int(norm.count) == 128
