@@ -87,6 +87,8 @@ def test_frames_are_scaled_and_wrong_shapes_named():
         phi(torch.zeros(5, 28, 28, 3, dtype=torch.uint8))
     with pytest.raises(ValueError, match="expects 5 action indices"):
         phi.loss(frames, torch.zeros(5, 2, dtype=torch.long), frames)
+    with pytest.raises(ValueError, match=r"action indices in \[0, 7\], outside the spec's 7 actions"):
+        phi.loss(frames, torch.tensor([0, 1, 2, 3, 7]), frames)
     with pytest.raises(TypeError, match="Categorical / OneHot action spec"):
         InverseDynamicsEmbedding((4,), Unbounded(shape=(), dtype=torch.int64))
 

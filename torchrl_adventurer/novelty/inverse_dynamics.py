@@ -127,7 +127,13 @@ class InverseDynamicsEmbedding(nn.Module):
                     f"InverseDynamicsEmbedding expects {n} action indices (or one-hot rows of "
                     f"{self.num_actions}), got shape {tuple(action.shape)} of dtype {action.dtype}"
                 )
-            return (action.reshape(n, -1).argmax(-1) if self.one_hot else action.reshape(n)).long()
+            idx = (action.reshape(n, -1).argmax(-1) if self.one_hot else action.reshape(n)).long()
+            if n and (int(idx.min()) < 0 or int(idx.max()) >= self.num_actions):
+                raise ValueError(
+                    f"InverseDynamicsEmbedding got action indices in [{int(idx.min())}, {int(idx.max())}], outside "
+                    f"the spec's {self.num_actions} actions"
+                )
+            return idx
         if action.numel() != n * self.action_dim:
             raise ValueError(
                 f"InverseDynamicsEmbedding expects {n} actions of {self.action_dim} dims, "
