@@ -1,20 +1,14 @@
 """benchmarks/reference_ppo.py: the binning and the comparison of the two PPOs' success curves."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import load_script
 
 
 @pytest.fixture(scope="module")
 def ref():
-    spec = importlib.util.spec_from_file_location("reference_ppo", ROOT / "benchmarks" / "reference_ppo.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/reference_ppo.py")
 
 
 def test_episodes_fall_in_the_window_their_step_ends_in(ref):

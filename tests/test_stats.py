@@ -3,18 +3,16 @@
 seeds that ``benchmarks/exploration.py aggregate`` reports (through TorchRL's ``bootstrap_estimate``,
 checked once here on its own)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import load_script
 from torchrl.collectors import bootstrap_estimate
 
 from torchrl_adventurer.stats import fold_moments
 
-ROOT = Path(__file__).resolve().parents[1]
 SKEWED = [100.0, 0.0, 6.0, 2.0, 1.0]  # sorted: 0, 1, 2, 6, 100; mean 21.8, median 2
 
 
@@ -118,10 +116,7 @@ def test_fold_moments_in_float32_buffers_stays_close_to_numpy():
 
 
 def _exploration():
-    spec = importlib.util.spec_from_file_location("exploration", ROOT / "benchmarks" / "exploration.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/exploration.py")
 
 
 def test_aggregate_reports_the_iqm_of_the_seeds_final_values(tmp_path):
