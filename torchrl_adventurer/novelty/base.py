@@ -38,6 +38,7 @@ __all__ = [
     "RunningObsNorm",
     "make_estimator",
     "check_observations",
+    "prepare_observations",
     "register_estimator",
     "estimator_names",
     "familiarity_drop",
@@ -120,6 +121,17 @@ def check_observations(obs: torch.Tensor, shape: tuple[int, ...], *, owner: str)
             "float images must lie in [0, 1] (uint8 frames are scaled by 255 here); "
             "pass uint8 frames or divide by 255 (TorchRL's ToTensorImage does)"
         )
+
+
+def prepare_observations(
+    obs: torch.Tensor, shape: tuple[int, ...], *, owner: str, norm: RunningObsNorm | None = None
+) -> torch.Tensor:
+    """:func:`check_observations`, then ``[N, *shape]`` floats: ``uint8`` scaled to [0, 1], the batch dims
+    flattened, and normalised by ``norm`` when given."""
+    check_observations(obs, shape, owner=owner)
+    x = obs.reshape(-1, *shape)
+    x = x.float().div_(255.0) if obs.dtype == torch.uint8 else x.float()
+    return x if norm is None else norm(x)
 
 
 class NoveltyEstimator(nn.Module):
@@ -252,12 +264,8 @@ class NoveltyEstimator(nn.Module):
 
     def preprocess(self, obs: torch.Tensor, *, normalize: bool = True) -> torch.Tensor:
         """Validate, scale uint8 to [0, 1], flatten batch dims, normalise."""
-        self.check_obs(obs)
-        x = obs.reshape(-1, *self.observation_shape)
-        x = x.float().div_(255.0) if obs.dtype == torch.uint8 else x.float()
-        if normalize and self.obs_norm is not None:
-            x = self.obs_norm(x)
-        return x
+        norm = self.obs_norm if normalize else None
+        return prepare_observations(obs, self.observation_shape, owner=type(self).__name__, norm=norm)
 
     @contextmanager
     def scoring(self) -> Iterator[None]:

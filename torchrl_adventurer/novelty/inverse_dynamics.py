@@ -21,7 +21,7 @@ from torchrl.data import Categorical, OneHot, TensorSpec
 from torchrl.objectives import LossModule
 
 from .. import keys as K
-from .base import RunningObsNorm, check_observations
+from .base import RunningObsNorm, prepare_observations
 from .networks import conv_out_dim, conv_trunk, lrelu, mlp
 
 __all__ = ["InverseDynamicsEmbedding", "InverseDynamicsLoss"]
@@ -103,18 +103,15 @@ class InverseDynamicsEmbedding(nn.Module):
         self.head = mlp([2 * latent_dim, hidden, out], act=nn.ReLU)
         self.latent_dim = latent_dim
 
-    def preprocess(self, obs: torch.Tensor) -> torch.Tensor:
+    def preprocess(self, obs: torch.Tensor, *, normalize: bool = True) -> torch.Tensor:
         """Validate, scale uint8 to [0, 1], flatten the batch dims, normalise vectors."""
-        check_observations(obs, self.observation_shape, owner=type(self).__name__)
-        x = obs.reshape(-1, *self.observation_shape)
-        x = x.float().div_(255.0) if obs.dtype == torch.uint8 else x.float()
-        return x if self.obs_norm is None else self.obs_norm(x)
+        norm = self.obs_norm if normalize else None
+        return prepare_observations(obs, self.observation_shape, owner=type(self).__name__, norm=norm)
 
     @torch.no_grad()
     def update_normalizer(self, obs: torch.Tensor) -> None:
         if self.obs_norm is not None:
-            check_observations(obs, self.observation_shape, owner=type(self).__name__)
-            self.obs_norm.update(obs.reshape(-1, *self.observation_shape).float())
+            self.obs_norm.update(self.preprocess(obs, normalize=False))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.encoder(self.preprocess(obs))

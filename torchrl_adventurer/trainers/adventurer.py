@@ -278,7 +278,7 @@ class AdventurerTrainer:
         """One pass of E3B's inverse-dynamics loss over the batch's transitions, in
         ``num_minibatches`` minibatches, on what the estimator sees of each observation."""
         key, frames = self.novelty.in_keys[0], self.novelty.last_frames
-        obs, nxt = batch.get(key), batch.get(("next", *((key,) if isinstance(key, str) else key)))
+        obs, nxt = batch.get(key), batch.get(("next", key))
         if frames is not None:
             obs, nxt = obs[..., -frames:, :, :], nxt[..., -frames:, :, :]
         transitions = TensorDict(
