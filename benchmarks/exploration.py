@@ -249,11 +249,12 @@ def evaluate_from_start(
         sticky_prob=cfg.get("sticky_prob", 0.25),
         layout_seed=cfg.get("layout_seed", 1),
         max_episode_steps=cfg.get("max_episode_steps") or None,
+        minigrid_obs=cfg.get("minigrid_obs", "pixels"),
     )
     env = make_env(cfg["env"], num_envs=num_envs, seed=seed + int(cfg.get("seed", 0)), vector=True, **kwargs)
     policy = None
     if cfg.get("policy", "ppo") != "random":
-        task = task_spec(cfg["env"])
+        task = task_spec(cfg["env"], minigrid_obs=kwargs["minigrid_obs"])
         policy = make_models(
             env.observation_spec, env.action_spec, image_key=task.obs_key if task.image else None
         ).actor

@@ -12,7 +12,8 @@
 # must carry its grid's settings; `exploration.py aggregate` names any setting the arms do not share.)
 # A cell is env:method:seed:frames[:extra recipe args separated by commas], e.g.
 # multiroom:adventurer:0:1000000:layout_seed=none for the procedural layout (its runs go
-# under multiroom_procedural, in runs/grid and in the export). Logs: runs/grid/lane_A.log, lane_B.log. Stop a
+# under multiroom_procedural, in runs/grid and in the export; with minigrid_obs=symbolic too, under
+# multiroom_procedural_symbolic). Logs: runs/grid/lane_A.log, lane_B.log. Stop a
 # lane after its current cell: touch runs/grid/stop_A (or stop_B). The lanes run at nice 19: they take the CPU
 # that nothing else wants, so the test suite (and Ray's workers, which Ray starts at nice 15) run at full speed
 # beside them.
@@ -29,10 +30,12 @@ lane() {
     for cell in $1; do
         [ -f "runs/grid/stop_$name" ] && break
         IFS=: read -r env method seed frames extra <<< "$cell"
-        args=() tag=()
+        args=() tag=() name=""
         if [ -n "${extra:-}" ]; then
             IFS=, read -r -a args <<< "$extra"
-            case "$extra" in *layout_seed=none*) tag=(--tag "${env}_procedural") ;; esac
+            case "$extra" in *layout_seed=none*) name="${env}_procedural" ;; esac
+            case "$extra" in *minigrid_obs=symbolic*) name="${name:-$env}_symbolic" ;; esac
+            if [ -n "$name" ]; then tag=(--tag "$name"); fi
         fi
         echo "$(date +%H:%M:%S) start $cell" >> "runs/grid/lane_$name.log"
         (cd "$tree" && OMP_NUM_THREADS=1 PYTHONPATH="$tree" nice -n 19 .venv/bin/python benchmarks/exploration.py run --env "$env" \

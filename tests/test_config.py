@@ -89,6 +89,11 @@ VALIDATE_CASES = [
         r"policy_obs_norm normalises vector observations, and multiroom gives images",
     ),
     (
+        "symbolic_off_minigrid",
+        ["env=montezuma", "minigrid_obs=symbolic"],
+        r"minigrid_obs=symbolic is a MiniGrid key, and montezuma is not a MiniGrid task",
+    ),
+    (
         "embedding_without_episodic",
         ["novelty=rnd", "episodic_embedding=inverse_dynamics"],
         r"episodic_embedding=inverse_dynamics is the episodic bonus's embedding.*set episodic=product",

@@ -62,6 +62,19 @@ def test_recipe_runs_on_every_env(env, tmp_path):
     assert ckpt["counters"]["frames"] == 128 and "estimator" in ckpt["parts"]
 
 
+def test_recipe_trains_on_minigrids_symbolic_view(tmp_path):
+    """``minigrid_obs=symbolic``: the policy's trunk, the BiGAN and the episodic bonus size themselves
+    from the 20 x 7 x 7 planes, and the maps score the symbolic views."""
+    out = _run(tmp_path, "env=multiroom", "minigrid_obs=symbolic", "episodic=product", "total_frames=128")
+    ckpt = load_checkpoint(out / "checkpoint.pt")
+    assert ckpt["counters"]["frames"] == 128 and (out / "maps.png").is_file()
+    first_conv = next(v for k, v in ckpt["parts"]["actor"].items() if k.endswith("weight") and v.dim() == 4)
+    assert first_conv.shape[1] == 20  # the trunk reads the 20 planes
+    assert json.loads((out / "config.json").read_text())["minigrid_obs"] == "symbolic"
+    rows = (out / "csv" / "scalars" / "novelty" / "L_G_mean.csv").read_text().splitlines()
+    assert len(rows) == 2 and all(math.isfinite(float(r.split(",")[1])) for r in rows)
+
+
 def test_plain_ppo_and_resume_continue_the_curves(tmp_path):
     out = _run(
         tmp_path, "env=fetch_pick_and_place", "novelty=none", "total_frames=128", "checkpoint_every=1", "eval_every=1"

@@ -14,7 +14,7 @@ __all__ = ["PPOConfig", "parse_overrides"]
 
 #: the config's key groups, in the order ``--help`` prints them
 GROUPS = {
-    "env": ("env", "layout_seed", "sticky_prob", "max_episode_steps", "clip_reward", "seed"),
+    "env": ("env", "layout_seed", "minigrid_obs", "sticky_prob", "max_episode_steps", "clip_reward", "seed"),
     "collector": (
         "policy",
         "total_frames",
@@ -88,6 +88,12 @@ class PPOConfig:
     layout_seed: int | None = 1
     """MiniGrid: every episode on the layout of this seed (the singleton
     setting); none, a new layout every episode (procedural)"""
+    minigrid_obs: Literal["pixels", "symbolic"] = "pixels"
+    """MiniGrid: what the policy and the estimator see of the agent's 7 x 7
+    view: its pixels (28 x 28 x 3), or ``symbolic``, its cells' (object,
+    colour, state) encodings as 20 one-hot planes, the observation RIDE,
+    NovelD and E3B report MiniGrid results on; the networks size themselves
+    from it"""
     sticky_prob: float = 0.25
     """Atari sticky-action probability (Machado et al. 2018)"""
     max_episode_steps: int | None = None
@@ -234,6 +240,8 @@ class PPOConfig:
                 f"env={self.env!r} is not one of {', '.join(ENV_NAMES)}, nor an ALE/..., Fetch..., Hand... or "
                 "MiniGrid-... id"
             )
+        if task is not None and self.minigrid_obs != "pixels" and task.family != "minigrid":
+            errs.append(f"minigrid_obs={self.minigrid_obs} is a MiniGrid key, and {self.env} is not a MiniGrid task")
         if self.novelty != "none" and not is_estimator_name(self.novelty):
             errs.append(
                 f"novelty={self.novelty!r} is not one of none, {', '.join(estimator_names())}, "
@@ -345,8 +353,17 @@ class PPOConfig:
     def env_kwargs(self) -> dict:
         """What ``make_single_env`` / ``make_env`` take from this config."""
         return dict(
-            sticky_prob=self.sticky_prob, max_episode_steps=self.max_episode_steps, layout_seed=self.layout_seed
+            sticky_prob=self.sticky_prob,
+            max_episode_steps=self.max_episode_steps,
+            layout_seed=self.layout_seed,
+            minigrid_obs=self.minigrid_obs,
         )
+
+    def task(self):
+        """The env's :class:`~torchrl_adventurer.envs.factory.TaskSpec`, with the observation ``minigrid_obs`` picks."""
+        from .envs.factory import task_spec
+
+        return task_spec(self.env, minigrid_obs=self.minigrid_obs)
 
     def estimator_kwargs(self) -> dict:
         """What ``make_estimator`` takes: ``novelty_kwargs``, and alpha for the BiGAN."""

@@ -16,6 +16,7 @@ from tensordict.utils import NestedKey
 
 # ---- observations the envs of torchrl_adventurer.envs.factory write
 PIXELS = "pixels"  #: uint8 ``[C, H, W]`` frames (Atari stack, MiniGrid view)
+SYMBOLIC = "symbolic"  #: MiniGrid: the 7 x 7 view's cell encodings as uint8 one-hot planes ``[20, 7, 7]``
 OBSERVATION = "observation"  #: robotics: the flat goal-conditioned vector
 LIVES = "lives"  #: Atari: ALE's lives count (int64 ``[1]``)
 RAM_CELL = "ram_cell"  #: Montezuma: RAM bytes room, x, y, inventory, room objects

@@ -91,7 +91,7 @@ def reachable_cells(u) -> set[tuple[int, int]]:
 
 def minigrid_views(env) -> tuple[np.ndarray, np.ndarray]:
     """The agent's view from every free cell it can reach on ``env``'s current
-    layout (a :class:`MiniGridPixels` env), in each of the 4 directions:
+    layout (a :class:`MiniGridPixels` or :class:`MiniGridSymbolic` env), in each of the 4 directions:
     ``views`` ``[4 n, C, H, W]`` (cell by cell, directions 0-3 within a cell) and
     each view's ``(x, y, room)`` ``[4 n, 3]``. The agent is placed by hand, so
     reset the env before playing on."""
@@ -104,18 +104,21 @@ def minigrid_views(env) -> tuple[np.ndarray, np.ndarray]:
         for d in range(4):
             u.agent_pos, u.agent_dir = (x, y), d
             obs = env.observe()
-            views.append(obs["pixels"])
+            views.append(obs[env.obs_key])
             where.append(obs["agent_cell"])
     return np.stack(views), np.stack(where)
 
 
 @torch.no_grad()
-def minigrid_novelty_grid(task: str, estimator: NoveltyEstimator, *, layout_seed: int = 1) -> np.ndarray:
+def minigrid_novelty_grid(
+    task: str, estimator: NoveltyEstimator, *, layout_seed: int = 1, obs: str = "pixels"
+) -> np.ndarray:
     """The estimator's novelty of the agent's view from every free cell the
     agent can reach, averaged over the 4 directions (NaN elsewhere):
     ``[height, width]``. Views are made by placing the agent on the cell of
-    the freshly reset layout and rendering what it would see."""
-    env = make_minigrid_gym(task, layout_seed=layout_seed)
+    the freshly reset layout and rendering what it would see (``obs``: as
+    pixels or symbolic, what the estimator was trained on)."""
+    env = make_minigrid_gym(task, obs=obs, layout_seed=layout_seed)
     env.reset()
     u = env.unwrapped
     out = np.full((u.height, u.width), np.nan)
@@ -134,6 +137,7 @@ def plot_minigrid_maps(
     *,
     estimator: NoveltyEstimator | None = None,
     layout_seed: int = 1,
+    obs: str = "pixels",
     title: str = "",
 ) -> Path:
     """Three panels: the layout, the steps spent on each cell (log colour
@@ -166,7 +170,7 @@ def plot_minigrid_maps(
     fig.colorbar(im, ax=axes[1], fraction=0.046, label="agent steps on the cell")
     axes[1].set_title(f"visits: {len(visits)} cells")
     if estimator is not None:
-        nov = minigrid_novelty_grid(task, estimator, layout_seed=layout_seed)
+        nov = minigrid_novelty_grid(task, estimator, layout_seed=layout_seed, obs=obs)
         axes[2].imshow(layout, extent=extent, alpha=0.35)
         im = axes[2].imshow(nov, extent=extent, cmap="magma")
         fig.colorbar(im, ax=axes[2], fraction=0.046, label="novelty B(s) of the view")

@@ -117,7 +117,14 @@ def plot_runs(
 
 
 def plot_run_pictures(
-    run_dir: str | Path, env: str, metrics, *, estimator=None, layout_seed: int | None = 1, title: str = ""
+    run_dir: str | Path,
+    env: str,
+    metrics,
+    *,
+    estimator=None,
+    layout_seed: int | None = 1,
+    minigrid_obs: str = "pixels",
+    title: str = "",
 ) -> list[Path]:
     """A finished run's pictures: ``curves.png`` (its exploration metrics, and
     the diagnostics of the intrinsic stream when it had an estimator) and, on
@@ -130,13 +137,19 @@ def plot_run_pictures(
     run_dir = Path(run_dir)
     names = exploration_curves([run_dir]) or (*exploration_metrics(env), *DIAGNOSTICS[:1])
     out = [plot_runs([run_dir], run_dir / "curves.png", metrics=names)]
-    task = task_spec(env)
+    task = task_spec(env, minigrid_obs=minigrid_obs)
     if task.family == "minigrid" and layout_seed is not None:
         from .maps import plot_minigrid_maps
 
         out.append(
             plot_minigrid_maps(
-                env, metrics.visits, run_dir / "maps.png", estimator=estimator, layout_seed=layout_seed, title=title
+                env,
+                metrics.visits,
+                run_dir / "maps.png",
+                estimator=estimator,
+                layout_seed=layout_seed,
+                obs=minigrid_obs,
+                title=title,
             )
         )
     elif env == "montezuma":
@@ -166,7 +179,7 @@ def load_run(run_dir: str | Path):
     for arms without one), built the way the recipe builds it."""
     from .checkpoint import load_checkpoint
     from .config import PPOConfig
-    from .envs.factory import make_env, task_spec
+    from .envs.factory import make_env
     from .trainers.novelty import make_novelty
 
     run_dir = Path(run_dir)
@@ -176,7 +189,7 @@ def load_run(run_dir: str | Path):
     estimator = None
     if cfg.novelty != "none":
         env = make_env(cfg.env, **cfg.env_kwargs())
-        novelty = make_novelty(cfg.novelty, env.observation_spec, task_spec(cfg.env), **cfg.estimator_kwargs())
+        novelty = make_novelty(cfg.novelty, env.observation_spec, cfg.task(), **cfg.estimator_kwargs())
         env.close()
         novelty.estimator.load_state_dict(ckpt["parts"]["estimator"])
         estimator = novelty.estimator

@@ -1,4 +1,4 @@
-"""MiniGrid tasks: pixels, fixed and procedural layouts, snapshots, TorchRL specs."""
+"""MiniGrid tasks: pixels, the symbolic view, fixed and procedural layouts, snapshots, TorchRL specs."""
 
 import pickle
 
@@ -9,7 +9,7 @@ from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_adventurer.envs.factory import make_env, make_single_env, task_spec
-from torchrl_adventurer.envs.minigrid import MiniGridPixels, egocentric_image, make_minigrid_gym
+from torchrl_adventurer.envs.minigrid import MiniGridPixels, egocentric_image, make_minigrid_gym, symbolic_planes
 from torchrl_adventurer.envs.snapshot import restore, snapshot
 
 
@@ -59,6 +59,69 @@ def test_egocentric_image_equals_minigrids_own_view(task):
     assert (opened > 0, carried > 0) == reached[task]
     again = pickle.loads(pickle.dumps(env)).unwrapped  # the env still pickles
     assert np.array_equal(again.gen_obs()["image"], MiniGridEnv.gen_obs(u)["image"])
+
+
+@pytest.mark.parametrize("task", ["multiroom", "doorkey8", "keycorridor_s3r3"])
+def test_the_symbolic_view_is_minigrids_encoding_one_hot_and_plays_as_the_pixels_env(task):
+    """Each cell of MiniGridSymbolic's view has one object type, one colour and one state plane lit, and
+    they decode to MiniGrid's own ``gen_obs`` image ([x, y] there, [y, x] here as in the pixels); on
+    new layouts, the symbolic and the pixels env of one seed play the same episodes."""
+    from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX
+    from minigrid.minigrid_env import MiniGridEnv
+
+    sym = make_minigrid_gym(task, obs="symbolic", layout_seed=None, seed=0, max_episode_steps=100)
+    pix = make_minigrid_gym(task, layout_seed=None, seed=0, max_episode_steps=100)
+    assert (sym.obs_key, pix.obs_key) == ("symbolic", "pixels")
+    assert sym.observation_space["symbolic"].shape == (20, 7, 7)
+    (s, _), (p, _) = sym.reset(seed=0), pix.reset(seed=0)
+    bounds = np.cumsum([0, len(OBJECT_TO_IDX), len(COLOR_TO_IDX), 3])
+    rng, episodes, doors = np.random.default_rng(0), 0, 0
+    for _ in range(400):
+        planes = s["symbolic"]
+        assert planes.dtype == np.uint8 and set(np.unique(planes)) <= {0, 255}
+        lit = [planes[a:b] > 0 for a, b in zip(bounds[:-1], bounds[1:])]
+        assert all((group.sum(0) == 1).all() for group in lit)
+        decoded = np.stack([group.argmax(0) for group in lit], -1)  # [y, x, field]
+        assert np.array_equal(decoded.transpose(1, 0, 2), MiniGridEnv.gen_obs(sym.unwrapped)["image"])
+        doors += int(lit[0][OBJECT_TO_IDX["door"]].any())
+        assert np.array_equal(s["agent_cell"], p["agent_cell"])
+        action = int(rng.integers(7))
+        s, rs, ts, us, si = sym.step(action)
+        p, rp, tp, up, pi = pix.step(action)
+        assert (rs, ts, us, si["is_success"]) == (rp, tp, up, pi["is_success"])
+        if ts or us:
+            (s, _), (p, _), episodes = sym.reset(), pix.reset(), episodes + 1
+    assert doors > 0  # the walks saw doors (their planes were checked)
+    assert episodes >= 3  # on new layouts: 100-step episodes
+
+
+def test_symbolic_planes_and_the_obs_option_refuse_what_they_cannot_encode():
+    with pytest.raises(ValueError, match=r"\[x, y, 3\] encoding, got shape \(7, 7\)"):
+        symbolic_planes(np.zeros((7, 7), np.uint8))
+    bad = np.zeros((7, 7, 3), np.uint8)
+    bad[0, 0, 1] = 6  # no seventh colour
+    with pytest.raises(ValueError, match=r"must lie below \(11, 6, 3\)"):
+        symbolic_planes(bad)
+    with pytest.raises(ValueError, match="observed as one of pixels, symbolic"):
+        make_minigrid_gym("multiroom", obs="rgb")
+    with pytest.raises(ValueError, match="minigrid_obs=symbolic is a MiniGrid option"):
+        task_spec("montezuma", minigrid_obs="symbolic")
+
+
+def test_the_symbolic_view_holds_its_specs_on_single_serial_parallel_and_vector_envs():
+    spec = task_spec("multiroom", minigrid_obs="symbolic")
+    assert (spec.obs_key, spec.image) == ("symbolic", True)
+    check_env_specs(make_single_env("multiroom", minigrid_obs="symbolic"))
+    check_env_specs(make_env("multiroom", num_envs=2, minigrid_obs="symbolic"))
+    vec = make_env("multiroom", num_envs=2, vector=True, minigrid_obs="symbolic")
+    check_env_specs(vec)
+    penv = ParallelEnv(2, lambda: make_single_env("multiroom", minigrid_obs="symbolic"))
+    try:
+        check_env_specs(penv)
+    finally:
+        penv.close()
+    td = vec.rollout(50, break_when_any_done=False)
+    assert td["symbolic"].shape == (2, 50, 20, 7, 7) and "pixels" not in td.keys()
 
 
 def test_an_env_that_makes_its_own_view_keeps_it():

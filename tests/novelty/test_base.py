@@ -165,7 +165,7 @@ def test_decoder_mirrors_the_trunk_at_any_size(shape):
 
 def test_images_below_the_trunks_minimum_raise():
     with pytest.raises(ValueError, match="too small"):
-        make_estimator("bigan", (1, 17, 17))
+        make_estimator("bigan", (1, 6, 6))
 
 
 def test_misleading_image_inputs_get_errors_that_name_the_fix():

@@ -14,7 +14,7 @@ from torchrl.envs.gym_like import default_info_dict_reader
 
 from .. import keys as K
 from .atari import ATARI_GAMES, make_atari_gym
-from .minigrid import MINIGRID_TASKS, make_minigrid_gym
+from .minigrid import MINIGRID_OBS, MINIGRID_TASKS, make_minigrid_gym
 from .robotics import ROBOTICS_TASKS, make_robotics_gym
 
 __all__ = [
@@ -61,9 +61,16 @@ class TaskSpec:
         return "pixels" if self.image else "vector"
 
 
-def task_spec(name: str) -> TaskSpec:
+def task_spec(name: str, *, minigrid_obs: str = "pixels") -> TaskSpec:
     """The :class:`TaskSpec` of a task name (``ENV_NAMES``, an ``ALE/...``,
-    ``Fetch...`` / ``Hand...`` or ``MiniGrid-...`` id)."""
+    ``Fetch...`` / ``Hand...`` or ``MiniGrid-...`` id). ``minigrid_obs``
+    (MiniGrid only): ``pixels``, or ``symbolic``, the view's cell encodings
+    under ``"symbolic"`` (:class:`~torchrl_adventurer.envs.minigrid.MiniGridSymbolic`)."""
+    if minigrid_obs not in MINIGRID_OBS:
+        raise ValueError(f"minigrid_obs={minigrid_obs!r} is not one of {', '.join(MINIGRID_OBS)}")
+    minigrid = name in MINIGRID_TASKS or name.startswith("MiniGrid-")
+    if minigrid_obs != "pixels" and not minigrid:
+        raise ValueError(f"minigrid_obs={minigrid_obs} is a MiniGrid option, and {name!r} is not a MiniGrid task")
     if name == "montezuma" or "MontezumaRevenge" in name:  # the RAM cells give rooms, cells, keys and doors
         return TaskSpec(
             "atari",
@@ -90,10 +97,10 @@ def task_spec(name: str) -> TaskSpec:
             False,
             ("train/object_moved_rate", "train/object_cells", "train/success_rate", "eval/success"),
         )
-    if name in MINIGRID_TASKS or name.startswith("MiniGrid-"):
+    if minigrid:
         return TaskSpec(
             "minigrid",
-            K.PIXELS,
+            K.SYMBOLIC if minigrid_obs == "symbolic" else K.PIXELS,
             True,
             None,
             False,
@@ -102,13 +109,22 @@ def task_spec(name: str) -> TaskSpec:
     raise ValueError(f"unknown env {name!r}; known: {', '.join(ENV_NAMES)}")
 
 
-def _gym_env(name: str, *, seed: int, sticky_prob: float, max_episode_steps: int | None, layout_seed: int | None):
+def _gym_env(
+    name: str,
+    *,
+    seed: int,
+    sticky_prob: float,
+    max_episode_steps: int | None,
+    layout_seed: int | None,
+    minigrid_obs: str = "pixels",
+):
     """The task's gymnasium env (before TorchRL wraps it) and its info keys' specs."""
-    family = task_spec(name).family
+    family = task_spec(name, minigrid_obs=minigrid_obs).family
     if family == "minigrid":
-        return make_minigrid_gym(name, layout_seed=layout_seed, max_episode_steps=max_episode_steps, seed=seed), {
-            K.IS_SUCCESS: ()
-        }
+        env = make_minigrid_gym(
+            name, obs=minigrid_obs, layout_seed=layout_seed, max_episode_steps=max_episode_steps, seed=seed
+        )
+        return env, {K.IS_SUCCESS: ()}
     if family == "atari":
         return make_atari_gym(name, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps or 4500, seed=seed), {}
     env = make_robotics_gym(name, max_episode_steps=max_episode_steps, seed=seed)
@@ -139,12 +155,19 @@ def make_single_env(
     sticky_prob: float = 0.25,
     max_episode_steps: int | None = None,
     layout_seed: int | None = 1,
+    minigrid_obs: str = "pixels",
 ) -> EnvBase:
     """One TorchRL env (``GymWrapper``) of a task, seeded. ``layout_seed``
     (MiniGrid only): every episode on the layout of this seed; ``None``, a new
-    layout each episode."""
+    layout each episode. ``minigrid_obs`` (MiniGrid only): ``pixels`` or
+    ``symbolic`` (:func:`task_spec`)."""
     gym_env, info = _gym_env(
-        name, seed=seed, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed
+        name,
+        seed=seed,
+        sticky_prob=sticky_prob,
+        max_episode_steps=max_episode_steps,
+        layout_seed=layout_seed,
+        minigrid_obs=minigrid_obs,
     )
     return _wrap(gym_env, info, (), discrete=task_spec(name).family != "robotics", seed=seed)
 
@@ -157,6 +180,7 @@ def make_vector_env(
     sticky_prob: float = 0.25,
     max_episode_steps: int | None = None,
     layout_seed: int | None = 1,
+    minigrid_obs: str = "pixels",
 ) -> EnvBase:
     """``num_envs`` envs of a task (seeds ``seed .. seed + num_envs - 1``) in one
     gymnasium ``SyncVectorEnv`` under one ``GymWrapper``.
@@ -172,7 +196,12 @@ def make_vector_env(
 
     made = [
         _gym_env(
-            name, seed=seed + i, sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed
+            name,
+            seed=seed + i,
+            sticky_prob=sticky_prob,
+            max_episode_steps=max_episode_steps,
+            layout_seed=layout_seed,
+            minigrid_obs=minigrid_obs,
         )
         for i in range(num_envs)
     ]
@@ -197,6 +226,7 @@ def make_env(
     max_episode_steps: int | None = None,
     clip_reward: bool = False,
     layout_seed: int | None = 1,
+    minigrid_obs: str = "pixels",
     vector: bool = False,
     snapshots: bool = False,
     batched: bool = False,
@@ -208,6 +238,8 @@ def make_env(
     (TorchRL's ``SignTransform``; RND and CleanRL clip Atari rewards this way,
     so the key's +100 weighs as much as any other event).
 
+    ``minigrid_obs="symbolic"`` (MiniGrid) observes the view's cell
+    encodings instead of its pixels (:func:`task_spec`).
     ``vector=True`` steps the envs in one ``SyncVectorEnv``
     (:func:`make_vector_env`: the same rollouts, faster). ``snapshots=True``
     puts an :class:`~torchrl_adventurer.envs.EnvSnapshot` first on the
@@ -220,7 +252,9 @@ def make_env(
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     from .memory import EnvSnapshot
 
-    kw = dict(sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed)
+    kw = dict(
+        sticky_prob=sticky_prob, max_episode_steps=max_episode_steps, layout_seed=layout_seed, minigrid_obs=minigrid_obs
+    )
     transforms = [RewardSum(in_keys=["reward"], out_keys=["episode_reward"])]
     if vector and (num_envs > 1 or batched):
         base = make_vector_env(name, num_envs=num_envs, seed=seed, **kw)
@@ -240,4 +274,4 @@ def make_task(name: str, **kwargs) -> tuple[EnvBase, TaskSpec]:
     """:func:`make_env` with the task's :class:`TaskSpec`: the env, and what a
     pipeline needs to know of it (the observation key, the frames the
     estimator sees, pixels or vector, the metrics it supports)."""
-    return make_env(name, **kwargs), task_spec(name)
+    return make_env(name, **kwargs), task_spec(name, minigrid_obs=kwargs.get("minigrid_obs", "pixels"))

@@ -1,5 +1,6 @@
-"""MiniGrid (Farama ``minigrid``) tasks with pixel observations, on one fixed
-layout (the "singleton" setting) or a new layout every episode (procedural).
+"""MiniGrid (Farama ``minigrid``) tasks with pixel observations (or the
+symbolic 7 x 7 x 3 encoding the literature reports on), on one fixed layout
+(the "singleton" setting) or a new layout every episode (procedural).
 
 MiniGrid is where exploration decides success at this machine's budgets: a
 uniform-random policy never finds the goal of MultiRoom-N4-S5 or
@@ -19,7 +20,15 @@ import numpy as np
 
 from .snapshot import check_snapshot_env, gym_env_id, minigrid_state, set_minigrid_state
 
-__all__ = ["MINIGRID_TASKS", "MiniGridPixels", "egocentric_image", "make_minigrid_gym"]
+__all__ = [
+    "MINIGRID_OBS",
+    "MINIGRID_TASKS",
+    "MiniGridPixels",
+    "MiniGridSymbolic",
+    "egocentric_image",
+    "make_minigrid_gym",
+    "symbolic_planes",
+]
 
 MINIGRID_TASKS = {
     "multiroom": "MiniGrid-MultiRoom-N4-S5-v1",
@@ -28,6 +37,8 @@ MINIGRID_TASKS = {
     "obstructedmaze_1dl": "MiniGrid-ObstructedMaze-1Dl-v0",
     "doorkey8": "MiniGrid-DoorKey-8x8-v0",
 }
+#: the observations a MiniGrid task can give (``make_minigrid_gym(obs=...)``, recipe key ``minigrid_obs``)
+MINIGRID_OBS = ("pixels", "symbolic")
 
 
 @functools.cache
@@ -122,6 +133,9 @@ class MiniGridPixels(gym.Wrapper):
             the same layout (the singleton setting); ``None`` draws a new layout
             every episode (procedural). Default: 1.
     """
+
+    #: the observation's key, the one the policy and the estimators read
+    obs_key = "pixels"
 
     def __init__(self, env: gym.Env, *, tile: int = 4, layout_seed: int | None = 1):
         super().__init__(env)
@@ -234,6 +248,76 @@ class MiniGridPixels(gym.Wrapper):
         return self.observe()
 
 
+def _plane_offsets() -> tuple[int, int, int]:
+    """The first plane of each field of a cell's encoding (object type, colour, state) in :func:`symbolic_planes`."""
+    from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX
+
+    return 0, len(OBJECT_TO_IDX), len(OBJECT_TO_IDX) + len(COLOR_TO_IDX)
+
+
+def symbolic_planes(image: np.ndarray) -> np.ndarray:
+    """MiniGrid's egocentric encoding ``[x, y, 3]`` (object type, colour,
+    state of each cell, as ``gen_obs()["image"]`` gives it) as one-hot planes
+    ``[20, y, x]`` (11 object types, 6 colours, 3 door states), uint8 0 or
+    255, laid out as the pixels are (the agent at the bottom centre).
+
+    255, not 1: every image path of the package (the policy's conv trunk,
+    the estimators) scales uint8 inputs by 1/255, so a lit plane reads as 1.0
+    and the inputs keep the scale the networks were sized for.
+
+        >>> image = np.zeros((7, 7, 3), np.uint8)
+        >>> image[3, 6] = (4, 2, 1)  # a closed blue door at x=3, y=6
+        >>> planes = symbolic_planes(image)
+        >>> planes.shape, int(planes.sum() // 255)
+        ((20, 7, 7), 147)
+        >>> [int(c) for c in np.flatnonzero(planes[:, 6, 3])]  # door, blue, closed
+        [4, 13, 18]
+    """
+    from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
+
+    sizes = (len(OBJECT_TO_IDX), len(COLOR_TO_IDX), len(STATE_TO_IDX))
+    if image.ndim != 3 or image.shape[-1] != 3:
+        raise ValueError(f"symbolic_planes takes MiniGrid's [x, y, 3] encoding, got shape {image.shape}")
+    if any(int(image[..., f].max()) >= n for f, n in enumerate(sizes)):
+        raise ValueError(
+            f"MiniGrid cell encodings must lie below {sizes} (object type, colour, state), "
+            f"got maxima {image.reshape(-1, 3).max(0).tolist()}"
+        )
+    w, h = image.shape[:2]
+    planes = np.zeros((sum(sizes), h, w), np.uint8)
+    ys, xs = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    for field, offset in enumerate(_plane_offsets()):
+        planes[offset + image[..., field].T, ys, xs] = 255
+    return planes
+
+
+class MiniGridSymbolic(MiniGridPixels):
+    """:class:`MiniGridPixels` with MiniGrid's symbolic 7 x 7 x 3 view instead
+    of pixels: the observation ``symbolic`` is :func:`symbolic_planes` of the
+    egocentric encoding (uint8 ``[20, 7, 7]``), what RIDE, NovelD and E3B
+    report their MiniGrid results on; ``agent_cell``, ``is_success``,
+    layouts and snapshots as in :class:`MiniGridPixels`."""
+
+    obs_key = "symbolic"
+
+    def __init__(self, env: gym.Env, *, layout_seed: int | None = 1):
+        super().__init__(env, layout_seed=layout_seed)
+        from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
+
+        view = env.unwrapped.agent_view_size
+        planes = len(OBJECT_TO_IDX) + len(COLOR_TO_IDX) + len(STATE_TO_IDX)
+        self.observation_space = gym.spaces.Dict(
+            {
+                "symbolic": gym.spaces.Box(0, 255, (planes, view, view), np.uint8),
+                "agent_cell": gym.spaces.Box(0, 10_000, (3,), np.int64),
+            }
+        )
+
+    def _obs(self, image: np.ndarray) -> dict:
+        px, py = (int(v) for v in self.env.unwrapped.agent_pos)
+        return {"symbolic": symbolic_planes(image), "agent_cell": np.array([px, py, self._room(px, py)], np.int64)}
+
+
 def _use_egocentric_image(u) -> None:
     """Let a ``MiniGridEnv`` compute its observations with :func:`egocentric_image`
     (its ``step`` and ``reset`` call ``gen_obs``). Envs whose class changes how the
@@ -265,12 +349,17 @@ class _GenObs:
 def make_minigrid_gym(
     task: str,
     *,
+    obs: str = "pixels",
     tile: int = 4,
     layout_seed: int | None = 1,
     max_episode_steps: int | None = None,
     seed: int | None = None,
 ) -> MiniGridPixels:
-    """Build a MiniGrid task by short name (``multiroom``, ``doorkey16``, ...) or id."""
+    """Build a MiniGrid task by short name (``multiroom``, ``doorkey16``, ...) or
+    id, observed as ``obs``: ``pixels`` (:class:`MiniGridPixels`, ``tile``
+    pixels a cell) or ``symbolic`` (:class:`MiniGridSymbolic`)."""
+    if obs not in MINIGRID_OBS:
+        raise ValueError(f"obs={obs!r}: a MiniGrid task is observed as one of {', '.join(MINIGRID_OBS)}")
     try:
         import minigrid  # noqa: F401  (registers the MiniGrid-* ids)
     except ImportError:
@@ -281,7 +370,12 @@ def make_minigrid_gym(
     if env_id not in gym.registry:
         raise ValueError(f"unknown MiniGrid task {task!r}; known: {', '.join(MINIGRID_TASKS)} or a 'MiniGrid-...' id")
     kwargs = {} if max_episode_steps is None else {"max_steps": max_episode_steps}
-    env = MiniGridPixels(gym.make(env_id, **kwargs), tile=tile, layout_seed=layout_seed)
+    base = gym.make(env_id, **kwargs)
+    env = (
+        MiniGridPixels(base, tile=tile, layout_seed=layout_seed)
+        if obs == "pixels"
+        else MiniGridSymbolic(base, layout_seed=layout_seed)
+    )
     if seed is not None:
         env.reset(seed=seed)
         env.action_space.seed(seed)

@@ -22,9 +22,12 @@ def lrelu() -> nn.Module:
 
 
 # (kernel, stride) of the three conv layers: Mnih et al. 2015 / RND for frames of
-# at least 36 x 36 (84 x 84 Atari), a smaller-kernel stack for 18-35 px (CIFAR's 32 x 32).
+# at least 36 x 36 (84 x 84 Atari), a smaller-kernel stack for 18-35 px (CIFAR's 32 x 32,
+# MiniGrid's 28 x 28 view), and 3 x 3 stride-1 convs for 7-17 cells (MiniGrid's symbolic
+# 7 x 7 view: 7 -> 5 -> 3 -> 1, every layer sees every cell of its input).
 _CONV_LARGE = ((8, 4), (4, 2), (3, 1))
 _CONV_SMALL = ((4, 2), (4, 2), (3, 1))
+_CONV_TINY = ((3, 1), (3, 1), (3, 1))
 
 
 def conv_layers(hw: Sequence[int]) -> tuple[tuple[int, int], ...]:
@@ -32,7 +35,9 @@ def conv_layers(hw: Sequence[int]) -> tuple[tuple[int, int], ...]:
         return _CONV_LARGE
     if min(hw) >= 18:
         return _CONV_SMALL
-    raise ValueError(f"images of size {tuple(hw)} are too small for the conv trunk (need at least 18 x 18)")
+    if min(hw) >= 7:
+        return _CONV_TINY
+    raise ValueError(f"images of size {tuple(hw)} are too small for the conv trunk (need at least 7 x 7)")
 
 
 def conv_shapes(hw: Sequence[int]) -> list[tuple[int, int]]:

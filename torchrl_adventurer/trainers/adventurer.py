@@ -35,7 +35,7 @@ from ..checkpoint import Checkpointer, CheckpointError, StopSignals, truncate_cs
 from ..collection import make_collector, make_worker_env, resettable_memory, resettable_share
 from ..config import PPOConfig, parse_cli, parse_overrides
 from ..envs import CombinedNovelty, EpisodicNovelty, IntrinsicReturnNorm, IntrinsicRewardNorm, replace_nonfinite_novelty
-from ..envs.factory import make_env, make_single_env, task_spec
+from ..envs.factory import make_env, make_single_env
 from ..metrics import ExplorationMetrics, Familiarity, ProgressPostfix, advantage_logs, intrinsic_logs
 from ..models import make_models, observation_norms
 from ..novelty import InverseDynamicsEmbedding, InverseDynamicsLoss, NoveltyTrainer
@@ -92,7 +92,7 @@ class AdventurerTrainer:
             why = f"output_dir={out} is not writable ({e.strerror}): the run could keep no checkpoint or log there"
             raise CheckpointError(e.errno, why) from e
         torch.manual_seed(cfg.seed)
-        task, env_kwargs = task_spec(cfg.env), cfg.env_kwargs()
+        task, env_kwargs = cfg.task(), cfg.env_kwargs()
 
         # env -> models -> novelty transform and intrinsic-reward normaliser
         spec_env = make_env(cfg.env, seed=cfg.seed, **env_kwargs)
@@ -341,6 +341,7 @@ class AdventurerTrainer:
             self.metrics,
             estimator=self.novelty.estimator if self.novelty else None,
             layout_seed=cfg.layout_seed,
+            minigrid_obs=cfg.minigrid_obs,
             title=f"{cfg.env}, {cfg.novelty}{'' if cfg.episodic == 'none' else f' x episodic ({cfg.episodic})'}, "
             f"{self.frames:,} frames",
         )
