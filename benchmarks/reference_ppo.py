@@ -164,7 +164,12 @@ def _plot(report: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     width = report["bin"]
-    for arm, label in (("ours", "ours (PPO, novelty=none)"), ("sb3", "stable-baselines3 PPO")):
+    for arm in report["arms"]:
+        label = (
+            "stable-baselines3 PPO"
+            if arm == "sb3"
+            else f"ours (PPO, novelty=none){'' if arm == 'ours' else ', ' + arm}"
+        )
         rows = report["arms"][arm]["iqm_ci"]
         xs = [min((i + 1) * width, report["frames"]) for i, r in enumerate(rows) if r is not None]
         mid = [r[0] for r in rows if r is not None]
@@ -176,14 +181,31 @@ def _plot(report: dict, path: Path) -> None:
     ax.set_xlabel("frames")
     ax.set_ylabel("training success (IQM, 95 % CI)")
     ax.set_ylim(-0.02, 1.02)
-    ax.set_title(f"{report['env']}, sparse reward", fontsize=9)
+    ax.set_title(f"{report['env']}, {'dense' if 'Dense' in report['env'] else 'sparse'} reward", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
-def compare(env_id: str, root: Path, width: int, out_json: Path) -> dict:
+#: the recipe settings a comparison records of each of our arms (from its first seed's config.json)
+OURS_SETTINGS = (
+    "num_envs",
+    "rollout_steps",
+    "num_minibatches",
+    "ppo_epochs",
+    "lr",
+    "gamma_ext",
+    "lmbda",
+    "clip_epsilon",
+    "entropy_coef",
+    "policy_obs_norm",
+)
+
+
+def compare(env_id: str, root: Path, width: int, out_json: Path, *, ours: dict[str, Path] | None = None) -> dict:
+    """SB3's runs under ``root / "sb3"`` beside ours: ``root / "ours"``, or each folder of ``ours``
+    (label -> folder of ``seed*`` recipe runs, e.g. our PPO under several settings)."""
     import numpy as np
     import torch
     from torchrl.collectors import bootstrap_estimate
@@ -194,12 +216,18 @@ def compare(env_id: str, root: Path, width: int, out_json: Path) -> dict:
         )
         return [float(est["estimate"]), float(est["ci_low"]), float(est["ci_high"])]
 
-    points = {}
-    for arm, read in (("sb3", _episodes_sb3), ("ours", _batches_ours)):
-        runs = sorted((root / arm).glob("seed*"))
+    arms = {"sb3": (root / "sb3", _episodes_sb3)}
+    arms.update({label: (path, _batches_ours) for label, path in (ours or {"ours": root / "ours"}).items()})
+    points, settings = {}, {}
+    for arm, (folder, read) in arms.items():
+        runs = sorted(folder.glob("seed*"))
         if not runs:
-            raise SystemExit(f"no {arm} runs under {root / arm}: run `reference_ppo.py {arm}` first")
+            kind = "sb3" if arm == "sb3" else "ours"
+            raise SystemExit(f"no {arm} runs under {folder}: run `reference_ppo.py {kind}` first")
         points[arm] = {r.name: read(r) for r in runs}
+        if (runs[0] / "config.json").is_file():
+            saved = json.loads((runs[0] / "config.json").read_text())
+            settings[arm] = {k: saved[k] for k in OURS_SETTINGS if k in saved}
     frames = max(p[-1][0] for runs in points.values() for p in runs.values())  # both arms on one grid of windows
     curves = {arm: {name: _binned(p, width, frames) for name, p in runs.items()} for arm, runs in points.items()}
     report = {"env": env_id, "frames": frames, "bin": width, "arms": {}}
@@ -210,6 +238,7 @@ def compare(env_id: str, root: Path, width: int, out_json: Path) -> dict:
             "seeds": list(seeds),
             "iqm_ci": per_bin,
             "last_bin_per_seed": [None if np.isnan(v) else float(v) for v in matrix[:, -1]],
+            **({"settings": settings[arm]} if arm in settings else {}),
         }
     if (root / "sb3").is_dir():
         first = next((root / "sb3").glob("seed*/run.json"), None)
@@ -239,6 +268,12 @@ def main(argv: list[str] | None = None) -> None:
     c.add_argument("--root", type=Path, required=True)
     c.add_argument("--bin", type=int, default=20_000)
     c.add_argument("--json", type=Path, required=True)
+    c.add_argument(
+        "--ours",
+        nargs="+",
+        metavar="LABEL=DIR",
+        help="our arms, each a folder of seed* runs (default: ROOT/ours, labelled ours)",
+    )
     args = p.parse_args(argv)
     if args.cmd == "random":
         print(
@@ -246,7 +281,13 @@ def main(argv: list[str] | None = None) -> None:
         )
         return
     if args.cmd == "compare":
-        print(json.dumps(compare(args.env, args.root, args.bin, args.json)["arms"], indent=1))
+        ours = None
+        if args.ours:
+            bad = [a for a in args.ours if "=" not in a]
+            if bad:
+                raise SystemExit(f"--ours takes LABEL=DIR, got {', '.join(bad)}")
+            ours = {label: Path(folder) for label, folder in (a.split("=", 1) for a in args.ours)}
+        print(json.dumps(compare(args.env, args.root, args.bin, args.json, ours=ours)["arms"], indent=1))
         return
     for seed in args.seeds:
         out = args.out / args.env

@@ -10,6 +10,7 @@ when an error is added to config.py without a case here.
 from __future__ import annotations
 
 import ast
+import dataclasses
 import inspect
 import sys
 import textwrap
@@ -259,3 +260,27 @@ def test_parse_cli_returns_the_config():
     assert parse_cli(["total_frames=4096", "progress=false"]) == parse_overrides(
         ["total_frames=4096", "progress=false"]
     )
+
+
+# ---- the task's PPO settings
+
+
+@pytest.mark.parametrize("env", ["montezuma", "multiroom", "fetch_pick_and_place", "hand_manipulate_block"])
+def test_ppo_keys_left_at_none_take_the_tasks_settings_and_given_ones_stay(env):
+    from torchrl_adventurer.envs.factory import PPO_DEFAULTS, task_spec
+
+    family = task_spec(env).family
+    cfg = parse_overrides([f"env={env}"])
+    assert {k: getattr(cfg, k) for k in config.TASK_KEYS} == PPO_DEFAULTS[family]
+    assert dataclasses.asdict(cfg)["gamma_ext"] == PPO_DEFAULTS[family]["gamma_ext"]  # config.json records the value
+    given = parse_overrides([f"env={env}", "gamma_ext=0.5", "ppo_epochs=3", "policy_obs_norm=false"])
+    assert (given.gamma_ext, given.ppo_epochs, given.policy_obs_norm) == (0.5, 3, False)
+    assert given.lr == PPO_DEFAULTS[family]["lr"]  # the keys not given still follow the task
+    assert PPO_DEFAULTS["robotics"]["gamma_ext"] != PPO_DEFAULTS["atari"]["gamma_ext"]  # the families do differ
+
+
+def test_the_config_reference_names_each_familys_ppo_setting():
+    help_text = config.config_help()
+    assert "gamma_ext=none  (float or none)  discount of the extrinsic reward; none: the task's (" in help_text
+    line = next(line for line in help_text.splitlines() if line.startswith("  clip_epsilon="))
+    assert line.endswith("none: the task's (atari and minigrid 0.1, robotics 0.2)")

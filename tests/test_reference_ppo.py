@@ -33,3 +33,21 @@ def test_compare_reads_both_kinds_of_run_and_reports_per_window_iqm(ref, tmp_pat
     assert json.loads((tmp_path / "out.json").read_text())["bin"] == 10 and (tmp_path / "out.png").is_file()
     with pytest.raises(SystemExit, match="no sb3 runs"):
         ref.compare("FetchReach-v4", tmp_path / "empty", 10, tmp_path / "x.json")
+
+
+def test_compare_takes_several_of_our_arms_and_records_their_settings(ref, tmp_path):
+    (tmp_path / "sb3" / "seed0").mkdir(parents=True)
+    (tmp_path / "sb3" / "seed0" / "episodes.csv").write_text("5,0\n15,1\n")
+    arms = {}
+    for label, epochs, wins in (("a", 4, "0"), ("b", 10, "1")):
+        run = tmp_path / label / "seed0"
+        (run / "csv" / "scalars" / "train").mkdir(parents=True)
+        (run / "csv" / "scalars" / "train" / "success_rate.csv").write_text(f"10,{wins}\n20,{wins}\n")
+        (run / "config.json").write_text(json.dumps({"ppo_epochs": epochs, "gamma_ext": 0.99, "seed": 0}))
+        arms[label] = tmp_path / label
+    report = ref.compare("FetchReach-v4", tmp_path, 10, tmp_path / "out.json", ours=arms)
+    assert list(report["arms"]) == ["sb3", "a", "b"]
+    assert [r[0] for r in report["arms"]["b"]["iqm_ci"]] == [1.0, 1.0]
+    assert report["arms"]["a"]["settings"] == {"ppo_epochs": 4, "gamma_ext": 0.99}  # recipe settings, not the seed
+    with pytest.raises(SystemExit, match="no c runs under"):
+        ref.compare("FetchReach-v4", tmp_path, 10, tmp_path / "x.json", ours={"c": tmp_path / "c"})

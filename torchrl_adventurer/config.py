@@ -67,6 +67,9 @@ GROUPS = {
     "logging": ("output_dir", "logger", "progress", "eval_every", "eval_max_steps", "checkpoint_every", "resume"),
 }
 
+#: keys whose none means the task's setting (``TaskSpec.ppo``, from ``envs.factory.PPO_DEFAULTS``)
+TASK_KEYS = ("lr", "gamma_ext", "ppo_epochs", "num_minibatches", "clip_epsilon", "entropy_coef", "policy_obs_norm")
+
 #: keys renamed since earlier versions, for a clear error
 RENAMED = {"extra": "novelty_kwargs"}
 
@@ -196,17 +199,21 @@ class PPOConfig:
     familiar the policy never trains from it (MiniGrid's resettable arm learns
     the goal from memory states, not from the env's start); below 1 the other
     episodes start where the env starts"""
-    # ---- PPO (CleanRL ppo_atari defaults)
-    lr: float = 2.5e-4
-    gamma_ext: float = 0.999
+    # ---- PPO: none takes the task's setting (envs.factory.PPO_DEFAULTS; --help lists them)
+    lr: float | None = None
+    """Adam learning rate of the policy and the critics"""
+    gamma_ext: float | None = None
+    """discount of the extrinsic reward"""
     lmbda: float = 0.95
-    ppo_epochs: int = 4
-    num_minibatches: int = 4
-    clip_epsilon: float = 0.1
-    entropy_coef: float = 0.01
+    ppo_epochs: int | None = None
+    """passes over each batch"""
+    num_minibatches: int | None = None
+    """minibatches each pass splits the batch into"""
+    clip_epsilon: float | None = None
+    entropy_coef: float | None = None
     critic_coef: float = 0.5
     max_grad_norm: float = 0.5
-    policy_obs_norm: bool = False
+    policy_obs_norm: bool | None = None
     """vector observations (robotics): the policy and the critic normalise the observation
     per feature by running statistics, folded in after each update (SB3's ``VecNormalize``)"""
     # ---- logging, evaluation, checkpoints
@@ -224,7 +231,22 @@ class PPOConfig:
     """path of a checkpoint to continue from"""
 
     def __post_init__(self):
+        self.resolve_task_defaults()
         self.validate()
+
+    def resolve_task_defaults(self) -> None:
+        """Set each of :data:`TASK_KEYS` left at none to the task's value
+        (``TaskSpec.ppo``); a value given stays. An unknown env resolves as
+        Atari, so that :meth:`validate` reports the env and nothing else."""
+        from .envs.factory import PPO_DEFAULTS, task_spec
+
+        try:
+            family = task_spec(self.env).family
+        except ValueError:
+            family = "atari"
+        for key, value in PPO_DEFAULTS[family].items():
+            if getattr(self, key) is None:
+                setattr(self, key, value)
 
     def validate(self) -> None:
         from .collection import ray_scoring_problem
@@ -460,6 +482,8 @@ def config_help() -> str:
             and isinstance(getattr(nxt, "value", None), ast.Constant)
         ):
             docs[node.target.id] = " ".join(str(nxt.value.value).split())
+    from .envs.factory import PPO_DEFAULTS
+
     hints = typing.get_type_hints(PPOConfig)
     default = PPOConfig()
     lines = ["key=value overrides of torchrl_adventurer.config.PPOConfig (optional keys take none):"]
@@ -467,11 +491,16 @@ def config_help() -> str:
         lines.append(f"{group}:")
         for name in names:
             kind = _kind(hints[name])
-            value = getattr(default, name)
-            lines.append(
-                f"  {name}={'none' if value is None else repr(value)}  ({kind})"
-                + (f"  {docs[name]}" if name in docs else "")
-            )
+            value = None if name in TASK_KEYS else getattr(default, name)
+            doc = docs.get(name, "")
+            if name in TASK_KEYS:  # families that share a value are named together
+                by_value: dict[str, list[str]] = {}
+                for family, settings in PPO_DEFAULTS.items():
+                    by_value.setdefault(repr(settings[name]), []).append(family)
+                task = ", ".join(f"{' and '.join(families)} {v}" for v, families in by_value.items())
+                doc = f"{doc}; none: the task's ({task})"
+                doc = doc.lstrip("; ")
+            lines.append(f"  {name}={'none' if value is None else repr(value)}  ({kind})" + (f"  {doc}" if doc else ""))
     return "\n".join(lines)
 
 

@@ -19,6 +19,7 @@ from .robotics import ROBOTICS_TASKS, make_robotics_gym
 
 __all__ = [
     "ENV_NAMES",
+    "PPO_DEFAULTS",
     "TaskSpec",
     "make_env",
     "make_single_env",
@@ -28,6 +29,40 @@ __all__ = [
 ]
 
 ENV_NAMES = ("montezuma", "gravitar", "solaris", "fetch_pick_and_place", "hand_manipulate_block", *MINIGRID_TASKS)
+
+
+#: CleanRL's ``ppo_atari`` settings with RND's extrinsic discount (Burda et al. 2018), for pixels
+_PPO_ATARI = {
+    "lr": 2.5e-4,
+    "gamma_ext": 0.999,
+    "ppo_epochs": 4,
+    "num_minibatches": 4,
+    "clip_epsilon": 0.1,
+    "entropy_coef": 0.01,
+    "policy_obs_norm": False,
+}
+#: The PPO settings each task family implies: what the config's ``none`` for
+#: these keys resolves to (``PPOConfig``), each family's with its source.
+#: Atari and MiniGrid: :data:`_PPO_ATARI`. Robotics (50- and 100-step
+#: goal-conditioned episodes): continuous-control PPO as stable-baselines3
+#: runs it (10 epochs of 64-state minibatches, clip 0.2, no entropy bonus,
+#: lr 3e-4, gamma 0.99, normalised observations). On FetchReachDense these
+#: reached 0.85 training success at 20-30k steps, SB3's own PPO 0.56 and the
+#: Atari settings 0.01 (one seed each, ``benchmarks/reference_ppo.py``,
+#: docs/results.md).
+PPO_DEFAULTS: dict[str, dict[str, object]] = {
+    "atari": _PPO_ATARI,
+    "minigrid": _PPO_ATARI,
+    "robotics": {
+        "lr": 3e-4,
+        "gamma_ext": 0.99,
+        "ppo_epochs": 10,
+        "num_minibatches": 16,
+        "clip_epsilon": 0.2,
+        "entropy_coef": 0.0,
+        "policy_obs_norm": True,
+    },
+}
 
 
 @dataclass(frozen=True)
@@ -59,6 +94,11 @@ class TaskSpec:
     def kind(self) -> str:
         """``"pixels"`` or ``"vector"``: what the estimator and the policy read."""
         return "pixels" if self.image else "vector"
+
+    @property
+    def ppo(self) -> dict[str, object]:
+        """The PPO settings the task implies (:data:`PPO_DEFAULTS`): what the config's ``none`` resolves to."""
+        return dict(PPO_DEFAULTS[self.family])
 
 
 def task_spec(name: str, *, minigrid_obs: str = "pixels") -> TaskSpec:
