@@ -414,11 +414,36 @@ def mismatched_settings(res: dict) -> dict[str, dict[str, object]]:
     return out
 
 
-def aggregate(root: Path, env: str, at: int | None = None, folder: str | None = None) -> dict:
+def _iqm_ci(values) -> dict:
+    from torchrl.collectors import bootstrap_estimate
+
+    est = bootstrap_estimate(
+        torch.tensor(values, dtype=torch.float64), statistic="iqm", generator=torch.Generator().manual_seed(0)
+    )
+    return {"iqm": float(est["estimate"]), "ci_low": float(est["ci_low"]), "ci_high": float(est["ci_high"])}
+
+
+def frames_to_success(runs: dict[Path, int], level: float, at: int | None = None) -> dict:
+    """The first frame at which each run's training success exceeds ``level``, and their IQM [95 % CI]
+    over seeds with "never" counted as the run's budget (a lower bound: the IQM cannot hide a seed that
+    never got there)."""
+    first = [_first_above(r, SUCCESS, level, at) for r in runs]
+    counted = [n if f is None else f for f, n in zip(first, runs.values())]
+    return {
+        "level": level,
+        "per_seed": first,
+        "never": sum(f is None for f in first),
+        "frames": _iqm_ci(counted) if counted else None,
+    }
+
+
+def aggregate(
+    root: Path, env: str, at: int | None = None, folder: str | None = None, *, success_level: float | None = None
+) -> dict:
     """IQM and 95 % bootstrap CI over seeds of each method's final metrics; with
     ``at``, read every run as it stood at ``at`` frames and leave out the runs
-    that have not got that far (listed under "incomplete")."""
-    from torchrl.collectors import bootstrap_estimate
+    that have not got that far (listed under "incomplete"). ``success_level``
+    adds :func:`frames_to_success` at that level (``first_success_above``)."""
 
     res: dict = {}
     for method in METHODS:
@@ -432,17 +457,11 @@ def aggregate(root: Path, env: str, at: int | None = None, folder: str | None = 
             vals = [v for v in (_final(r, metric, at) for r in runs) if v is not None]
             if not vals:
                 continue
-            est = bootstrap_estimate(
-                torch.tensor(vals, dtype=torch.float64), statistic="iqm", generator=torch.Generator().manual_seed(0)
-            )
-            res[method][metric] = {
-                "iqm": float(est["estimate"]),
-                "ci_low": float(est["ci_low"]),
-                "ci_high": float(est["ci_high"]),
-                "per_seed": vals,
-            }
+            res[method][metric] = {**_iqm_ci(vals), "per_seed": vals}
         if SUCCESS in final_metrics(env):
             res[method]["first_success_above_half"] = [_first_above(r, SUCCESS, 0.5, at) for r in runs]
+            if success_level is not None and runs:
+                res[method]["first_success_above"] = frames_to_success(runs, success_level, at)
         if runs:
             res[method]["settings"] = shared_settings(list(runs))
     return res
@@ -478,6 +497,12 @@ def main(argv: list[str] | None = None) -> dict:
         choices=["rnd", "eq5"],
         help="the one intrinsic-reward normaliser of every arm with an estimator",
     )
+    p.add_argument(
+        "--success-level",
+        type=float,
+        default=None,
+        help="aggregate: also the frames each run needs to pass this training success (e.g. 0.4 on Fetch)",
+    )
     p.add_argument("--episodes-per-env", type=int, default=8, help="evaluate: episodes in each env")
     p.add_argument("--eval-envs", type=int, default=16, help="evaluate: envs")
     p.add_argument("extra", nargs="*", help="more recipe key=value overrides")
@@ -511,7 +536,7 @@ def main(argv: list[str] | None = None) -> dict:
             episodes_per_env=args.episodes_per_env,
             num_envs=args.eval_envs,
         )
-    res = aggregate(root, args.env, args.at_frames, args.tag)
+    res = aggregate(root, args.env, args.at_frames, args.tag, success_level=args.success_level)
     out = Path(args.out or root / f"{args.env}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))
@@ -540,10 +565,12 @@ def markdown_table(res: dict, env: str) -> str:
     names = (*final_metrics(env), *(m for m in START_EVAL if any(m in r for r in res.values())))
     seeded = [m for m in (SUCCESS, START_EVAL[0]) if m in names]
     first = any("first_success_above_half" in r for r in res.values())
+    level = next((r["first_success_above"]["level"] for r in res.values() if "first_success_above" in r), None)
     head = [
         *names,
         *(f"{m}, per seed" for m in seeded),
         *([f"first frame with {SUCCESS} > 0.5, per seed"] if first else []),
+        *([f"frames to {SUCCESS} > {level} (never: the budget)"] if level is not None else []),
     ]
     lines = ["| method | seeds | " + " | ".join(head) + " |", "|---|---|" + "---|" * len(head)]
     for method, r in res.items():
@@ -555,6 +582,15 @@ def markdown_table(res: dict, env: str) -> str:
                     "never" if f is None else f"{round(f / 1000)}k" for f in r.get("first_success_above_half", [])
                 )
                 or "-"
+            )
+        if level is not None:
+            block = r.get("first_success_above")
+            f = block and block["frames"]
+            cells.append(
+                f"{f['iqm'] / 1000:.0f}k [{f['ci_low'] / 1000:.0f}k, {f['ci_high'] / 1000:.0f}k], "
+                f"never in {block['never']} of {len(block['per_seed'])}"
+                if f
+                else "-"
             )
         lines.append(f"| {method} | {r['seeds']} | " + " | ".join(cells) + " |")
     if differ := mismatched_settings(res):

@@ -244,6 +244,15 @@ def test_aggregate_records_when_each_seed_first_passed_half_success(tmp_path):
     assert "train/success_rate" not in mod.markdown_table(
         mod.aggregate(tmp_path, "montezuma"), "montezuma"
     )  # nothing there: no rows
+    # frames to a success level (Fetch's 0.4): seed 1 never passes 0.55 and counts as its budget, 4096 frames
+    block = mod.aggregate(tmp_path, "multiroom", success_level=0.55)["ppo"]["first_success_above"]
+    assert block["per_seed"] == [3072, 4096] and block["never"] == 0
+    block = mod.aggregate(tmp_path, "multiroom", success_level=0.7)["ppo"]["first_success_above"]
+    assert block["per_seed"] == [3072, None] and block["never"] == 1
+    assert block["frames"]["iqm"] == pytest.approx((3072 + 4096) / 2)
+    table = mod.markdown_table(mod.aggregate(tmp_path, "multiroom", success_level=0.7), "multiroom").splitlines()
+    assert table[0].endswith("| frames to train/success_rate > 0.7 (never: the budget) |")
+    assert table[2].endswith("| 3k, 4k | 4k [3k, 4k], never in 1 of 2 |")
 
 
 def test_aggregate_names_the_settings_the_arms_do_not_share(tmp_path):
