@@ -8,6 +8,8 @@ runs in its own process.
     python benchmarks/pipeline.py --env multiroom --batches 8 --no-scaling --json results/pipeline_minigrid.json
     python benchmarks/pipeline.py --collectors --env multiroom --json results/collectors.json  \
 # single, multi (fork, spawn), ray (1, 2)
+    python benchmarks/pipeline.py --profile --env multiroom --batches 6 --json results/profile_multiroom.json  \
+# seconds per phase of a batch, per arm
 """
 
 from __future__ import annotations
@@ -90,6 +92,71 @@ def _recipe(
     (f1, s1), (fn, sn) = rows[0], rows[-1]  # time/sps is cumulative: frames / seconds since the loop started
     steady = (fn - f1) / (fn / sn - f1 / s1)  # without the first batch, which waits for the workers to start
     return {"sps": sn, "steady_sps": steady, "update_s": sum(updates) / len(updates)}
+
+
+#: the arms of ``--profile`` (recipe overrides)
+PROFILE_ARMS = {
+    "ppo": ["novelty=none"],
+    "ppo_rnd": ["novelty=rnd"],
+    "ppo_adventurer": ["novelty=bigan"],
+    "adventurer_episodic": ["novelty=bigan", "episodic=product"],
+}
+
+
+def _phases(overrides: list[str], num_envs: int, batches: int, steps: int, env: str) -> dict:
+    """The recipe's seconds per phase of a batch (``time/<phase>_s``, trainers.timing.PHASES),
+    averaged over the batches but the first (which waits for the first collection's warm start),
+    and the batch's wall time (the sum of the phases plus what no phase covers: logging)."""
+    from torchrl_adventurer.trainers import adventurer as trainer_module
+    from torchrl_adventurer.trainers.timing import PHASES
+
+    with tempfile.TemporaryDirectory() as out:
+        trainer_module.main(
+            [
+                f"env={env}",
+                f"num_envs={num_envs}",
+                f"rollout_steps={steps}",
+                f"total_frames={num_envs * steps * (batches + 1)}",
+                f"output_dir={out}",
+                "progress=false",
+                "eval_every=0",
+                "checkpoint_every=1000",
+                "obs_norm_warmup=128",
+                *overrides,
+            ]
+        )
+        scalars = Path(out) / "csv" / "scalars" / "time"
+
+        def mean(name: str) -> float | None:
+            f = scalars / f"{name}.csv"
+            if not f.is_file():
+                return None
+            values = [float(r.split(",")[1]) for r in f.read_text().splitlines()[1:]]
+            return sum(values) / len(values)
+
+        phases = {name: s for name in PHASES if (s := mean(f"{name}_s")) is not None}
+        sps = [tuple(map(float, r.split(",")[:2])) for r in (scalars / "sps.csv").read_text().splitlines()]
+    (f1, s1), (fn, sn) = sps[0], sps[-1]
+    batch_s = (fn / sn - f1 / s1) / (len(sps) - 1)  # wall time per batch, the first left out
+    return {"phases": phases, "batch_s": batch_s, "steady_sps": num_envs * steps / batch_s}
+
+
+def _profile_table(res: dict) -> str:
+    from torchrl_adventurer.trainers.timing import PHASES
+
+    arms = list(res["arms"])
+    lines = ["| phase | " + " | ".join(arms) + " |", "|---|" + "---|" * len(arms)]
+    for phase in (*PHASES, "other"):
+        cells = []
+        for arm in arms:
+            r = res["arms"][arm]
+            sec = r["batch_s"] - sum(r["phases"].values()) if phase == "other" else r["phases"].get(phase)
+            cells.append("-" if sec is None else f"{sec:.3f} s ({sec / r['batch_s']:.0%})")
+        if any(c != "-" for c in cells):
+            lines.append(f"| {phase} | " + " | ".join(cells) + " |")
+    lines.append("| batch | " + " | ".join(f"{res['arms'][a]['batch_s']:.3f} s" for a in arms) + " |")
+    lines.append("| SPS | " + " | ".join(f"{res['arms'][a]['steady_sps']:.0f}" for a in arms) + " |")
+    return "\n".join(lines)
 
 
 #: the collector configurations of ``--collectors`` (recipe overrides)
@@ -193,7 +260,9 @@ def _child(spec: dict) -> None:
     import torch
 
     torch.manual_seed(0)
-    fn = {"env_only": _env_only, "env_only_ale_vector": _env_only_ale_vector, "recipe": _recipe}[spec["kind"]]
+    fn = {"env_only": _env_only, "env_only_ale_vector": _env_only_ale_vector, "recipe": _recipe, "phases": _phases}[
+        spec["kind"]
+    ]
     args = {k: v for k, v in spec.items() if k != "kind"}
     res = fn(**args)
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -224,6 +293,9 @@ def main(argv: list[str] | None = None) -> dict:
         action="store_true",
         help="only the collector comparison (single, multi fork/spawn, ray 1/2) and its projection",
     )
+    p.add_argument(
+        "--profile", action="store_true", help="only the seconds per phase of a batch, per arm (PROFILE_ARMS)"
+    )
     p.add_argument("--novelty", default="bigan", help="--collectors: the estimator")
     p.add_argument("--rounds", type=int, default=2, help="--collectors: alternating rounds")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -231,6 +303,30 @@ def main(argv: list[str] | None = None) -> dict:
     if args.child:
         _child(json.loads(args.child))
         return {}
+    if args.profile:
+        steps, envs = (32, 4) if args.quick else (128, 16)
+        batches = args.batches or (2 if args.quick else 6)
+        res = {
+            "settings": {"env": args.env, "num_envs": envs, "rollout_steps": steps, "batches": batches},
+            "command": "python benchmarks/pipeline.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "arms": {
+                name: run(
+                    {
+                        "kind": "phases",
+                        "overrides": o,
+                        "num_envs": envs,
+                        "batches": batches,
+                        "steps": steps,
+                        "env": args.env,
+                    }
+                )
+                for name, o in PROFILE_ARMS.items()
+            },
+        }
+        print(_profile_table(res))
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=2))
+        return res
     if args.collectors:
         steps, envs = (32, 4) if args.quick else (128, 16)
         res = collectors(

@@ -60,6 +60,29 @@ def test_recipe_runs_on_every_env(env, tmp_path):
     assert json.loads((out / "config.json").read_text())["env"] == env
     ckpt = load_checkpoint(out / "checkpoint.pt")
     assert ckpt["counters"]["frames"] == 128 and "estimator" in ckpt["parts"]
+    # the seconds of each phase of a batch: the estimator's arms run them all but E3B's embedding
+    timing = out / "csv" / "scalars" / "time"
+    seconds = {
+        f.stem[:-2]: [float(r.split(",")[1]) for r in f.read_text().splitlines()] for f in timing.glob("*_s.csv")
+    }
+    assert set(seconds) == {"collect", "metrics", "score", "normalise", "gae", "ppo", "estimator", "sync", "update"}
+    assert all(len(v) == 2 and min(v) >= 0 for v in seconds.values())
+    (f1, s1), (f2, s2) = [tuple(map(float, r.split(",")[:2])) for r in (timing / "sps.csv").read_text().splitlines()]
+    wall = f2 / s2 - f1 / s1  # the second batch's wall time, from the cumulative SPS
+    assert sum(v[1] for k, v in seconds.items() if k != "update") <= wall + 1e-6  # no phase counted twice
+    assert sum(v[1] for k, v in seconds.items() if k not in ("update", "collect")) <= seconds["update"][1] + 1e-6
+
+
+def test_a_phase_timer_names_its_phases():
+    from torchrl_adventurer.trainers.timing import PhaseTimer
+
+    timer = PhaseTimer()
+    with pytest.raises(ValueError, match="unknown phase 'learn'; the phases are collect, metrics"):
+        with timer("learn"):
+            pass
+    timer.add("collect", 0.5)
+    timer.add("collect", 0.25)
+    assert timer.pop() == {"time/collect_s": 0.75} and timer.pop() == {}
 
 
 def test_recipe_trains_on_minigrids_symbolic_view(tmp_path):

@@ -44,6 +44,7 @@ from ..plotting import plot_run_pictures
 from .evaluation import evaluate_policy
 from .novelty import make_novelty, warm_up_normalizer
 from .ppo import minibatch_update, ppo_update
+from .timing import PhaseTimer
 
 __all__ = ["AdventurerTrainer", "code_version", "main", "record_start", "train"]
 
@@ -152,6 +153,7 @@ class AdventurerTrainer:
             self.embedding_loss = InverseDynamicsLoss(self.embedding)
             self.embedding_optim = torch.optim.Adam(self.embedding.parameters(), lr=cfg.lr, eps=1e-5)
         self.metrics, self.familiarity = ExplorationMetrics(), Familiarity()
+        self.timer = PhaseTimer()  # seconds per phase of each batch, logged as time/<phase>_s
 
         # checkpoints: the stateful parts, and what a checkpoint must come from to resume this run
         parts = dict(
@@ -238,40 +240,51 @@ class AdventurerTrainer:
     def learn(self, batch: TensorDictBase) -> dict[str, float]:
         """One update on a collected ``[num_envs, T]`` batch, in Algorithm 1's order
         (see the class docstring); returns what to log."""
-        cfg, novelty = self.cfg, self.novelty
+        cfg, novelty, timer = self.cfg, self.novelty, self.timer
         logs: dict[str, float] = {}
         if novelty:
-            batch = novelty(batch)  # scored unless the envs did it
-            logs["novelty/nonfinite_scores"] = float(replace_nonfinite_novelty(batch))
+            with timer("score"):
+                batch = novelty(batch)  # scored unless the envs did it
+                logs["novelty/nonfinite_scores"] = float(replace_nonfinite_novelty(batch))
             if self.episodic is not None:  # the envs' episodes, carried on from the previous batch
-                batch = self.combined(self.episodic(batch))
-            batch = self.reward_norm(batch)  # Eq. 5 (or RND's), statistics updated once per batch
-            logs.update(intrinsic_logs(batch), **self.familiarity.heldout(batch["next", K.NOVELTY]))
+                with timer("episodic"):
+                    batch = self.combined(self.episodic(batch))
+            with timer("normalise"):
+                batch = self.reward_norm(batch)  # Eq. 5 (or RND's), statistics updated once per batch
+                logs.update(intrinsic_logs(batch), **self.familiarity.heldout(batch["next", K.NOVELTY]))
         else:
             batch["next", K.INTRINSIC_REWARD] = torch.zeros_like(batch["next", K.REWARD])
-        logs.update(advantage_logs(self.gae(batch), self.beta))
-        ppo = ppo_update(
-            self.loss_fn,
-            self.optim,
-            batch,
-            epochs=cfg.ppo_epochs,
-            minibatches=cfg.num_minibatches,
-            max_grad_norm=cfg.max_grad_norm,
-        )
-        logs.update({f"train/{k}": v for k, v in ppo.items()})
-        for norm in self.obs_norms:  # after the update: the batch was collected and trained on with the old ones
-            norm.update(batch.get(K.OBSERVATION))
-        if novelty:  # estimator update on the visited states (Algorithm 1, lines 11-17)
-            states = novelty.visited_states(batch)
-            est_logs = self.estimator_trainer.update(
-                states, fraction=cfg.novelty_fraction, epochs=cfg.novelty_epochs, minibatches=cfg.novelty_minibatches
+        with timer("gae"):
+            logs.update(advantage_logs(self.gae(batch), self.beta))
+        with timer("ppo"):
+            ppo = ppo_update(
+                self.loss_fn,
+                self.optim,
+                batch,
+                epochs=cfg.ppo_epochs,
+                minibatches=cfg.num_minibatches,
+                max_grad_norm=cfg.max_grad_norm,
             )
-            self.familiarity.trained(self.estimator_trainer.trained_scores)
-            est_logs.update(novelty.estimator.diagnostics(states[:512]))
-            logs.update({f"novelty/{k}": v for k, v in est_logs.items()})
+            logs.update({f"train/{k}": v for k, v in ppo.items()})
+            for norm in self.obs_norms:  # after the update: the batch was collected and trained on with the old ones
+                norm.update(batch.get(K.OBSERVATION))
+        if novelty:  # estimator update on the visited states (Algorithm 1, lines 11-17)
+            with timer("estimator"):
+                states = novelty.visited_states(batch)
+                est_logs = self.estimator_trainer.update(
+                    states,
+                    fraction=cfg.novelty_fraction,
+                    epochs=cfg.novelty_epochs,
+                    minibatches=cfg.novelty_minibatches,
+                )
+                self.familiarity.trained(self.estimator_trainer.trained_scores)
+                est_logs.update(novelty.estimator.diagnostics(states[:512]))
+                logs.update({f"novelty/{k}": v for k, v in est_logs.items()})
         if self.embedding is not None:
-            logs.update({f"episodic/{k}": v for k, v in self._embedding_update(batch).items()})
-        self.collector.update_policy_weights_()
+            with timer("embedding"):
+                logs.update({f"episodic/{k}": v for k, v in self._embedding_update(batch).items()})
+        with timer("sync"):
+            self.collector.update_policy_weights_()
         return logs
 
     def _embedding_update(self, batch: TensorDictBase) -> dict[str, float]:
@@ -304,12 +317,15 @@ class AdventurerTrainer:
         bar = tqdm.tqdm(total=cfg.total_frames, initial=self.frames, unit="frames", disable=not cfg.progress)
         postfix = ProgressPostfix()
         t_start, sps_frames = time.perf_counter(), 0
+        t_ready = t_start  # when the loop last asked the collector for a batch
         with StopSignals() as stop:
             try:
                 for batch in self.collector:
                     t_batch = time.perf_counter()
+                    self.timer.add("collect", t_batch - t_ready)
                     batch = batch.to(cfg.device)
-                    logs: dict[str, float] = self.metrics(batch)
+                    with self.timer("metrics"):
+                        logs: dict[str, float] = self.metrics(batch)
                     if self.iteration == 0 and self.warmup:
                         logs["time/warmup_frames"] = float(self.warmup)
                     if cfg.policy == "ppo":  # policy=random, the benchmark's floor, trains nothing
@@ -318,6 +334,7 @@ class AdventurerTrainer:
                     sps_frames += batch.numel()
                     now = time.perf_counter()
                     logs.update({"time/sps": sps_frames / (now - t_start), "time/update_s": now - t_batch})
+                    logs.update(self.timer.pop())
                     if self.eval_env is not None and self.iteration % cfg.eval_every == 0:
                         logs.update(evaluate_policy(self.actor, self.eval_env, max_steps=cfg.eval_max_steps))
                     for k, v in logs.items():
@@ -331,6 +348,7 @@ class AdventurerTrainer:
                             f"{stop.requested}: stopped at {self.frames:,} frames; resume={ckpt.path}", file=sys.stderr
                         )
                         break
+                    t_ready = time.perf_counter()
                 ckpt.save(frames=self.frames, iteration=self.iteration)
             finally:
                 self.shutdown()
