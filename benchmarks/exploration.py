@@ -111,6 +111,8 @@ RUN_KEYS = frozenset(
 )
 #: what configs written before commit 5d0cb98 (optional keys became ``None``) hold for ``None``
 LEGACY_NONE = {"max_episode_steps": 0, "intrinsic_norm_decay": 0.0}
+#: keys added with the behaviour of the runs before them as a value: a config without the key ran with it
+ADDED_AS = {"policy_obs_norm": False, "minigrid_obs": "pixels"}
 
 
 def final_metrics(env: str) -> tuple[str, ...]:
@@ -366,7 +368,8 @@ def shared_settings(runs: list[Path]) -> dict:
     of the novelty group (estimator schedule, intrinsic-reward normaliser) are an
     estimator arm's only: PPO and random play never read them. A key a run's config
     does not hold (it ran before the key existed) is recorded as :data:`ABSENT` for that
-    run, so that a setting added since never reads as shared; renamed keys are left out.
+    run, so that a setting added since never reads as shared, unless the key came with
+    the earlier runs' behaviour as a value (:data:`ADDED_AS`); renamed keys are left out.
     ``code_version`` is the commit each run started from."""
     from torchrl_adventurer.config import GROUPS, RENAMED
 
@@ -376,7 +379,7 @@ def shared_settings(runs: list[Path]) -> dict:
     skip = ARM_KEYS | RUN_KEYS | set(RENAMED) | (set() if estimator else set(GROUPS["novelty"]))
     out = {}
     for key in sorted({k for c in configs for k in c} - skip):
-        values = [c.get(key, ABSENT) for c in configs]  # a run whose config lacks the key ran before it existed
+        values = [c.get(key, ADDED_AS.get(key, ABSENT)) for c in configs]  # a run whose config lacks it ran before it
         out[key] = values[0] if all(v == values[0] for v in values) else {"per_seed": values}
     versions = [_code_version(r) for r in runs if (r / "config.json").is_file()]
     if versions:

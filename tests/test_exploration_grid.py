@@ -324,6 +324,14 @@ def test_aggregate_names_the_settings_the_arms_do_not_share(tmp_path):
     (ppo0 / "run_info.json").write_text(json.dumps({"starts": [{"git_commit": "abc", "resumed": False}]}))
     again = mod.aggregate(tmp_path, "multiroom")["ppo"]["settings"]
     assert again["vector_env"] == {"per_seed": [True, mod.ABSENT]}
+    # ... unless it came with the earlier runs' behaviour as its value: minigrid_obs, policy_obs_norm
+    (ppo0 / "config.json").write_text(json.dumps({**configs[("ppo", 0)], "minigrid_obs": "pixels"}))
+    assert mod.aggregate(tmp_path, "multiroom")["ppo"]["settings"]["minigrid_obs"] == "pixels"
+    (ppo0 / "config.json").write_text(json.dumps({**configs[("ppo", 0)], "minigrid_obs": "symbolic"}))
+    assert mod.aggregate(tmp_path, "multiroom")["ppo"]["settings"]["minigrid_obs"] == {
+        "per_seed": ["symbolic", "pixels"]
+    }
+    (ppo0 / "config.json").write_text(json.dumps({**configs[("ppo", 0)], "vector_env": True}))
     assert again["code_version"] == {"per_seed": ["abc", "<unrecorded>"]}
     last = mod.markdown_table(res, "multiroom").splitlines()[-1]
     assert (
