@@ -7,7 +7,7 @@ runs in its own process.
     python benchmarks/pipeline.py --quick --json /tmp/pipe.json # under a minute or two
     python benchmarks/pipeline.py --env multiroom --batches 8 --no-scaling --json results/pipeline_minigrid.json
     python benchmarks/pipeline.py --collectors --env multiroom --json results/collectors.json  \
-# single, multi (fork, spawn), ray (1, 2)
+# single, multi (fork, spawn), async, ray (1, 2)
     python benchmarks/pipeline.py --profile --env multiroom --batches 6 --json results/profile_multiroom.json  \
 # seconds per phase of a batch, per arm
 """
@@ -164,6 +164,7 @@ COLLECTORS = {
     "single": ["collector=single"],
     "multi_fork_2": ["collector=multi", "num_workers=2", "mp_start_method=fork"],
     "multi_spawn_2": ["collector=multi", "num_workers=2", "mp_start_method=spawn"],
+    "async": ["collector=async"],
     "ray_1": ["collector=ray", "num_collectors=1"],
     "ray_2": ["collector=ray", "num_collectors=2"],
 }

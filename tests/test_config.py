@@ -69,7 +69,7 @@ VALIDATE_CASES = [
         ["ray_address=auto"],
         r"ray_address and num_workers_per_collector are collector=ray keys: set collector=ray",
     ),
-    ("multi_keys", ["mp_start_method=spawn"], r"mp_start_method is a collector=multi key: set collector=multi"),
+    ("multi_keys", ["mp_start_method=spawn"], r"mp_start_method is a collector=multi \(or async\) key: set collector"),
     (
         "multi_num_envs",
         ["collector=multi", "num_envs=3", "num_workers=2"],

@@ -299,7 +299,7 @@ def test_bad_config_values_raise_clear_errors():
         parse_overrides(["collector=ray", "resettable=true", "num_workers_per_collector=2", "num_envs=8"])
     with pytest.raises(ValueError, match="ray_address and num_workers_per_collector are collector=ray keys"):
         parse_overrides(["ray_address=auto"])
-    with pytest.raises(ValueError, match="mp_start_method is a collector=multi key"):
+    with pytest.raises(ValueError, match=r"mp_start_method is a collector=multi \(or async\) key"):
         parse_overrides(["mp_start_method=spawn"])
     assert parse_overrides(["collector=ray", "resettable=true"]).resettable  # worker-side scoring on Ray
 

@@ -112,3 +112,43 @@ def test_the_recipe_syncs_worker_weights_once_per_iteration_and_workers_act_on_t
     _main(recipe, tmp_path, "env=multiroom", "novelty=rnd", "collector=multi", "num_workers=2", "total_frames=192")
     assert syncs == [1, 2, 3]  # once per iteration, after its PPO update
     assert checked == [True, True, True]
+
+
+def test_async_collection_runs_at_most_one_update_behind(tmp_path, monkeypatch):
+    """collector=async: one worker collects (and scores) the next batch while the learner updates on this
+    one. Each batch starts with the policy of one update before, and every step of it was taken with that
+    policy or the one the learner has now (the worker applies weights as they arrive): a lag of at most one
+    update, which PPO's ratio against the stored log-probs accounts for."""
+    import copy
+
+    recipe = trainer_module
+    seen, actors = [], []
+    make_collector, ppo_update = recipe.make_collector, recipe.ppo_update
+
+    def keeping(env_fn, actor, **k):
+        assert k["asynchronous"] and k["num_workers"] == 1 and k["novelty"] is not None  # scored in the worker
+        actors.append(actor)
+        return make_collector(env_fn, actor, **k)
+
+    def check(loss_fn, optim, batch, **kwargs):
+        (actor,) = actors
+        td = batch.exclude("action_log_prob").clone()
+        with torch.no_grad():
+            now = torch.isclose(actor.get_dist(td).log_prob(batch["action"]), batch["action_log_prob"], atol=1e-4)
+            before = (
+                torch.isclose(seen[-1][1].get_dist(td).log_prob(batch["action"]), batch["action_log_prob"], atol=1e-4)
+                if seen
+                else now
+            )
+        seen.append(((now.reshape(-1), before.reshape(-1)), copy.deepcopy(actor)))
+        return ppo_update(loss_fn, optim, batch, **kwargs)
+
+    monkeypatch.setattr(recipe, "make_collector", keeping)
+    monkeypatch.setattr(recipe, "ppo_update", check)
+    out = _main(recipe, tmp_path, "env=multiroom", "novelty=rnd", "collector=async", "total_frames=256")
+    assert (out / "checkpoint.pt").is_file() and len(seen) == 4
+    (now, _), _ = seen[0]
+    assert now.all()  # the first batch: the initial policy, which the learner still has
+    for (now, before), _ in seen[1:]:
+        assert before[0] and (now | before).all()  # starts one update behind, never further
+    assert any(not now.all() for (now, _), _ in seen[1:])  # and the lag is real: not every step is the learner's

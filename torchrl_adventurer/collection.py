@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict
-from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 from torchrl.envs import Compose, EnvBase, ParallelEnv, TransformedEnv
 from torchrl.envs.utils import RandomPolicy
 from torchrl.weight_update import MultiProcessWeightSyncScheme
@@ -153,6 +153,7 @@ def make_collector(
     frames_per_batch: int,
     total_frames: int,
     num_workers: int | None = None,
+    asynchronous: bool = False,
     novelty: NoveltyTransform | None = None,
     device: str = "cpu",
     start_method: str | None = None,
@@ -172,7 +173,12 @@ def make_collector(
     - ``num_workers=N``: a ``MultiSyncCollector`` of N processes, started with
       TorchRL's start method (``spawn`` unless the program set one), or with
       ``start_method``, which this sets as the program's global start method
-      (the only one TorchRL 0.15's ``MultiSyncCollector`` reads).
+      (the only one TorchRL 0.15's ``MultiSyncCollector`` reads). With
+      ``asynchronous=True``, TorchRL's ``MultiAsyncCollector`` instead: its
+      workers collect on while the learner updates, and each iteration yields
+      the batch one worker finished (``frames_per_batch`` frames of its envs),
+      collected with the weights it held when it started that batch: with one
+      worker, the weights of one update before.
     - ``ray_collectors=N``: TorchRL's ``RayCollector`` with N remote
       collectors of ``workers_per_collector`` env processes each, on a local
       Ray instance sized to this machine or, with ``ray_address`` (``auto``,
@@ -230,14 +236,13 @@ def make_collector(
             num_workers=num_workers,
             ctx=ctx,
         )
-    collector = MultiSyncCollector(
+    collector = (MultiAsyncCollector if asynchronous else functools.partial(MultiSyncCollector, cat_results=0))(
         [functools.partial(env_fn, w) for w in range(num_workers)],
         actor,
         frames_per_batch=frames_per_batch,
         total_frames=total_frames,
         device="cpu",
         storing_device="cpu",
-        cat_results=0,
         auto_register_policy_transforms=False,
         weight_sync_schemes=schemes,
         collector_class=NoveltyCollector,

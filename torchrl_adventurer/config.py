@@ -115,18 +115,21 @@ class PPOConfig:
     """envs stepped together (per collector in total)"""
     rollout_steps: int = 128
     """steps per env per batch (batch = num_envs * rollout_steps)"""
-    collector: Literal["single", "multi", "ray"] = "single"
+    collector: Literal["single", "multi", "ray", "async"] = "single"
     """``single``: one Collector; ``multi``: MultiSyncCollector with ``num_workers`` processes (workers score
     novelty); ``ray``: TorchRL's RayCollector with ``num_collectors`` remote collectors (the learner scores the
-    batch; the workers do with ``resettable=true``). Workers get the estimator's and the policy's weights
-    through TorchRL weight-sync schemes after each update"""
+    batch; the workers do with ``resettable=true``); ``async``: one worker process (TorchRL's
+    MultiAsyncCollector) collects and scores the next batch while the learner updates on this one, so each
+    batch comes from the policy and estimator of one update before (a lag of one batch; PPO's ratio is taken
+    against the stored log-probs). Workers get the estimator's and the policy's weights through TorchRL
+    weight-sync schemes after each update"""
     vector_env: bool = True
     """step each collector's envs in one gymnasium ``SyncVectorEnv`` (the same
     rollouts as a ``SerialEnv``, faster)"""
     num_workers: int = 2
     """``collector=multi``: worker processes, each stepping ``num_envs / num_workers`` envs"""
     mp_start_method: Literal["fork", "spawn", "forkserver"] | None = None
-    """``collector=multi``: how worker processes start; none: TorchRL's default (spawn, unless the
+    """``collector=multi`` or ``async``: how worker processes start; none: TorchRL's default (spawn, unless the
     program set a start method)"""
     num_collectors: int = 2
     """``collector=ray``: remote collectors, each stepping ``num_envs / num_collectors`` envs"""
@@ -354,8 +357,8 @@ class PPOConfig:
             errs.append(ray_problem)
         if self.collector != "ray" and (self.ray_address is not None or self.num_workers_per_collector != 1):
             errs.append("ray_address and num_workers_per_collector are collector=ray keys: set collector=ray")
-        if self.collector != "multi" and self.mp_start_method is not None:
-            errs.append("mp_start_method is a collector=multi key: set collector=multi")
+        if self.collector not in ("multi", "async") and self.mp_start_method is not None:
+            errs.append("mp_start_method is a collector=multi (or async) key: set collector=multi")
         if self.collector == "multi" and self.num_envs % self.num_workers:
             errs.append(f"num_envs={self.num_envs} must be a multiple of num_workers={self.num_workers}")
         if (self.num_envs * self.rollout_steps) % self.num_minibatches:

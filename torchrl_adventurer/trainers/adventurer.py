@@ -198,7 +198,7 @@ class AdventurerTrainer:
     def _make_collector(self, env_kwargs: dict):
         """Multi workers (and resettable envs) score novelty in their envs, else the learner scores the batch."""
         cfg = self.cfg
-        workers = cfg.num_workers if cfg.collector == "multi" and cfg.policy == "ppo" else None
+        workers = {"multi": cfg.num_workers, "async": 1}.get(cfg.collector) if cfg.policy == "ppo" else None
         ray_collectors = cfg.num_collectors if cfg.collector == "ray" else None
         per_worker = cfg.num_envs // (workers or (ray_collectors or 1) * cfg.num_workers_per_collector)
         in_env = self.novelty if workers or cfg.resettable else None
@@ -229,6 +229,7 @@ class AdventurerTrainer:
             frames_per_batch=cfg.frames_per_batch,
             total_frames=cfg.total_frames - self.frames,
             num_workers=workers,
+            asynchronous=cfg.collector == "async",
             novelty=in_env,
             device=cfg.device,
             start_method=cfg.mp_start_method,
