@@ -30,12 +30,12 @@ lane() {
     for cell in $1; do
         [ -f "runs/grid/stop_$name" ] && break
         IFS=: read -r env method seed frames extra <<< "$cell"
-        args=() tag=() name=""
+        args=() tag=() folder=""
         if [ -n "${extra:-}" ]; then
             IFS=, read -r -a args <<< "$extra"
-            case "$extra" in *layout_seed=none*) name="${env}_procedural" ;; esac
-            case "$extra" in *minigrid_obs=symbolic*) name="${name:-$env}_symbolic" ;; esac
-            if [ -n "$name" ]; then tag=(--tag "$name"); fi
+            case "$extra" in *layout_seed=none*) folder="${env}_procedural" ;; esac
+            case "$extra" in *minigrid_obs=symbolic*) folder="${folder:-$env}_symbolic" ;; esac
+            if [ -n "$folder" ]; then tag=(--tag "$folder"); fi
         fi
         echo "$(date +%H:%M:%S) start $cell" >> "runs/grid/lane_$name.log"
         (cd "$tree" && OMP_NUM_THREADS=1 PYTHONPATH="$tree" nice -n 19 .venv/bin/python benchmarks/exploration.py run --env "$env" \
