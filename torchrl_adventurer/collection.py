@@ -176,9 +176,10 @@ def make_collector(
       (the only one TorchRL 0.15's ``MultiSyncCollector`` reads). With
       ``asynchronous=True``, TorchRL's ``MultiAsyncCollector`` instead: its
       workers collect on while the learner updates, and each iteration yields
-      the batch one worker finished (``frames_per_batch`` frames of its envs),
-      collected with the weights it held when it started that batch: with one
-      worker, the weights of one update before.
+      the batch one worker finished (``frames_per_batch`` frames of its envs).
+      With one worker, a batch starts with the weights of one update before
+      and the worker applies newer ones as they arrive: at most one update
+      behind.
     - ``ray_collectors=N``: TorchRL's ``RayCollector`` with N remote
       collectors of ``workers_per_collector`` env processes each, on a local
       Ray instance sized to this machine or, with ``ray_address`` (``auto``,
