@@ -121,8 +121,8 @@ class PPOConfig:
     batch; the workers do with ``resettable=true``); ``async``: one worker process (TorchRL's
     MultiAsyncCollector) collects and scores the next batch while the learner updates on this one: each
     batch starts with the policy and estimator of one update before, and takes the newest from when they
-    arrive (at most one update behind; PPO's ratio is taken against the stored log-probs). Workers get the estimator's and the policy's weights through TorchRL
-    weight-sync schemes after each update"""
+    arrive (at most one update behind; PPO's ratio is taken against the stored log-probs). Workers get the
+    estimator's and the policy's weights through TorchRL weight-sync schemes after each update"""
     vector_env: bool = True
     """step each collector's envs in one gymnasium ``SyncVectorEnv`` (the same
     rollouts as a ``SerialEnv``, faster)"""
