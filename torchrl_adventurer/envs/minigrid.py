@@ -199,8 +199,12 @@ class MiniGridPixels(gym.Wrapper):
             idx = self._lut[agent, codes]
         tiles = self._table[idx.T]  # [y, x, t, t, 3]
         frame = tiles.transpose(4, 0, 2, 1, 3).reshape(3, view * self.tile, view * self.tile)
-        px, py = (int(v) for v in u.agent_pos)
-        return {"pixels": np.ascontiguousarray(frame), "agent_cell": np.array([px, py, self._room(px, py)], np.int64)}
+        return {"pixels": np.ascontiguousarray(frame), "agent_cell": self._agent_cell()}
+
+    def _agent_cell(self) -> np.ndarray:
+        """The agent's x, y and room index (``agent_cell``)."""
+        px, py = (int(v) for v in self.env.unwrapped.agent_pos)
+        return np.array([px, py, self._room(px, py)], np.int64)
 
     def observe(self) -> dict:
         """The observation of the env's current state (after the state was
@@ -248,11 +252,12 @@ class MiniGridPixels(gym.Wrapper):
         return self.observe()
 
 
-def _plane_offsets() -> tuple[int, int, int]:
-    """The first plane of each field of a cell's encoding (object type, colour, state) in :func:`symbolic_planes`."""
-    from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX
+@functools.cache
+def _plane_sizes() -> tuple[int, int, int]:
+    """How many planes each field of a cell's encoding (object type, colour, state) takes in :func:`symbolic_planes`."""
+    from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
 
-    return 0, len(OBJECT_TO_IDX), len(OBJECT_TO_IDX) + len(COLOR_TO_IDX)
+    return len(OBJECT_TO_IDX), len(COLOR_TO_IDX), len(STATE_TO_IDX)
 
 
 def symbolic_planes(image: np.ndarray) -> np.ndarray:
@@ -273,9 +278,7 @@ def symbolic_planes(image: np.ndarray) -> np.ndarray:
         >>> [int(c) for c in np.flatnonzero(planes[:, 6, 3])]  # door, blue, closed
         [4, 13, 18]
     """
-    from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
-
-    sizes = (len(OBJECT_TO_IDX), len(COLOR_TO_IDX), len(STATE_TO_IDX))
+    sizes = _plane_sizes()
     if image.ndim != 3 or image.shape[-1] != 3:
         raise ValueError(f"symbolic_planes takes MiniGrid's [x, y, 3] encoding, got shape {image.shape}")
     if any(int(image[..., f].max()) >= n for f, n in enumerate(sizes)):
@@ -286,7 +289,7 @@ def symbolic_planes(image: np.ndarray) -> np.ndarray:
     w, h = image.shape[:2]
     planes = np.zeros((sum(sizes), h, w), np.uint8)
     ys, xs = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
-    for field, offset in enumerate(_plane_offsets()):
+    for field, offset in enumerate(np.cumsum((0, *sizes[:-1]))):
         planes[offset + image[..., field].T, ys, xs] = 255
     return planes
 
@@ -302,20 +305,16 @@ class MiniGridSymbolic(MiniGridPixels):
 
     def __init__(self, env: gym.Env, *, layout_seed: int | None = 1):
         super().__init__(env, layout_seed=layout_seed)
-        from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
-
         view = env.unwrapped.agent_view_size
-        planes = len(OBJECT_TO_IDX) + len(COLOR_TO_IDX) + len(STATE_TO_IDX)
         self.observation_space = gym.spaces.Dict(
             {
-                "symbolic": gym.spaces.Box(0, 255, (planes, view, view), np.uint8),
+                "symbolic": gym.spaces.Box(0, 255, (sum(_plane_sizes()), view, view), np.uint8),
                 "agent_cell": gym.spaces.Box(0, 10_000, (3,), np.int64),
             }
         )
 
     def _obs(self, image: np.ndarray) -> dict:
-        px, py = (int(v) for v in self.env.unwrapped.agent_pos)
-        return {"symbolic": symbolic_planes(image), "agent_cell": np.array([px, py, self._room(px, py)], np.int64)}
+        return {"symbolic": symbolic_planes(image), "agent_cell": self._agent_cell()}
 
 
 def _use_egocentric_image(u) -> None:
