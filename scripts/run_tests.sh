@@ -9,5 +9,4 @@ bash scripts/setup.sh
 .venv/bin/ruff format --check torchrl_adventurer recipes benchmarks tests scripts
 .venv/bin/python scripts/gen_config_docs.py --check
 bash scripts/build_docs.sh > /dev/null
-# two workers, one per core (tests/conftest.py gives each one torch thread); the Ray tests share one worker
-exec .venv/bin/python -m pytest -q -n 2 --dist loadgroup --durations=15 "$@"
+exec .venv/bin/python -m pytest -q --durations=15 "$@"

@@ -1,15 +1,10 @@
 import importlib.util
-import os
 from pathlib import Path
 
 import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-
-if os.environ.get("PYTEST_XDIST_WORKER"):  # one worker per core: one thread each, in the subprocesses they start too
-    os.environ["OMP_NUM_THREADS"] = "1"
-    torch.set_num_threads(1)
 
 
 def load_script(relative: str):

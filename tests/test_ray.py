@@ -18,9 +18,6 @@ from torchrl_adventurer.novelty import NoveltyTrainer
 from torchrl_adventurer.trainers import adventurer as trainer_module
 from torchrl_adventurer.trainers import make_novelty
 
-# one local Ray instance at a time: pytest-xdist runs these tests in one worker
-pytestmark = pytest.mark.xdist_group("ray")
-
 TINY = [
     "num_envs=2",
     "rollout_steps=32",
