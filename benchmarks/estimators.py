@@ -5,7 +5,8 @@
 
 Inputs: the newest Atari frame (1 x 84 x 84 uint8) and FetchPickAndPlace-sized
 vectors (31 floats), batch 256, default estimator settings. ``score`` runs under
-``torch.inference_mode``; ``train`` is one ``NoveltyTrainer.step``. Each rate is
+``torch.inference_mode``; ``train`` is one ``NoveltyTrainer.step``
+(``bigan_joint``: the BiGAN with ``NoveltyTrainer(joint_step=True)``). Each rate is
 the median of interleaved rounds; ratios are to RND measured in the same run.
 Prints a markdown table.
 """
@@ -22,8 +23,10 @@ import torch
 
 from torchrl_adventurer.novelty import NoveltyTrainer, make_estimator
 
-NAMES = ["bigan", "bigan_lg", "bigan_ld", "rnd", "vae", "gaex"]
+NAMES = ["bigan", "bigan_joint", "bigan_lg", "bigan_ld", "rnd", "vae", "gaex"]
 SHAPES = {"image": (1, 84, 84), "vector": (31,)}
+#: rows that train a registered estimator with other NoveltyTrainer settings: (estimator, trainer keywords)
+VARIANTS = {"bigan_joint": ("bigan", {"joint_step": True})}
 
 
 def _rate(fn, batch: int, seconds: float) -> float:
@@ -36,9 +39,10 @@ def _rate(fn, batch: int, seconds: float) -> float:
 
 def _setup(name: str, shape: tuple[int, ...], batch: int):
     torch.manual_seed(0)
+    name, trainer_kwargs = VARIANTS.get(name, (name, {}))
     est = make_estimator(name, shape)
     obs = torch.randint(0, 256, (batch, *shape), dtype=torch.uint8) if len(shape) == 3 else torch.randn(batch, *shape)
-    trainer = NoveltyTrainer(est)
+    trainer = NoveltyTrainer(est, **trainer_kwargs)
     trainer.step(obs)  # normaliser initialised, as in use
 
     def score():

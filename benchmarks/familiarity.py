@@ -53,6 +53,8 @@ CONFIGS = {
     ),
     # EMA scoring and the slow discriminator, but the L1 cycle-consistency loss and E/G at 1e-3
     "bigan_l1": ("bigan", {"recon_loss": "l1"}, {"lr": {"discriminator": 2e-5, "generator": 1e-3}}),
+    # today's BiGAN with simultaneous D and E/G steps from one forward pass (NoveltyTrainer's joint_step)
+    "bigan_joint": ("bigan", {}, {"joint_step": True}),
 }
 NEW_ROOM_SHARE = 0.25
 HELD_OUT = 1024

@@ -58,6 +58,15 @@ def test_novelty_builds_that_estimator_and_trains_it(novelty, cls, alpha, tmp_pa
     if alpha is not None:
         assert trainer.estimator.alpha == alpha
     assert all(opt.state for opt in trainer.optimizers.values())  # each of its optimisers stepped on the batch
+    assert trainer.joint_step is False  # the default: alternating steps
+
+
+def test_novelty_joint_step_reaches_the_estimators_trainer(tmp_path, monkeypatch):
+    caught: dict[str, list] = {}
+    _catch(monkeypatch, trainer_module, "NoveltyTrainer", caught)
+    _main(trainer_module, tmp_path, "env=multiroom", "novelty=bigan", "novelty_joint_step=true", "total_frames=64")
+    (trainer,) = caught["NoveltyTrainer"]
+    assert trainer.joint_step is True and all(opt.state for opt in trainer.optimizers.values())
 
 
 def test_ppo_moves_the_actor_and_critic(tmp_path, monkeypatch):

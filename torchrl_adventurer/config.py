@@ -43,6 +43,7 @@ GROUPS = {
         "novelty_minibatches",
         "novelty_lr",
         "novelty_max_failures",
+        "novelty_joint_step",
         "obs_norm_warmup",
         "episodic",
         "episodic_ridge",
@@ -172,6 +173,11 @@ class PPOConfig:
     """the estimator's Adam learning rate; none: the estimator's own defaults per parameter group"""
     novelty_max_failures: int = 10
     """estimator updates in a row that may be rolled back for a non-finite loss or gradient before the run stops"""
+    novelty_joint_step: bool = False
+    """true: each estimator step takes every parameter group's gradient from one
+    forward pass, then steps them all (simultaneous steps; the BiGAN's D and
+    E/G share one pass of E, G and D); false: alternating steps, D first, each
+    group's losses recomputed (``NoveltyTrainer``), what the grids ran"""
     obs_norm_warmup: int = 6400
     """random-agent steps per env that fill the estimator's input normaliser
     before the first scored batch (RND / CleanRL: 50 x 128); not counted in

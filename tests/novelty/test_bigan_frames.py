@@ -9,9 +9,11 @@ from torchrl_adventurer.validation import auroc
 STEPS, BATCH = 200, 64
 
 
-def _fit(data: torch.Tensor, steps: int = STEPS) -> BiGANNovelty:
+def _fit(data: torch.Tensor, steps: int = STEPS, **trainer_kwargs) -> BiGANNovelty:
     est = BiGANNovelty((1, 84, 84))
-    NoveltyTrainer(est).fit(data, steps=steps, batch_size=BATCH, generator=torch.Generator().manual_seed(0))
+    NoveltyTrainer(est, **trainer_kwargs).fit(
+        data, steps=steps, batch_size=BATCH, generator=torch.Generator().manual_seed(0)
+    )
     return est.eval()
 
 
@@ -24,6 +26,16 @@ def montezuma_bigan(atari_frames):
 
 def test_montezuma_trained_bigan_finds_mirrored_and_other_game_novel(atari_frames, montezuma_bigan):
     est = montezuma_bigan
+    heldout = atari_frames["heldout"]
+    familiar = est.score(heldout)
+    assert auroc(familiar, est.score(heldout.flip(-1))) >= 0.9
+    assert auroc(familiar, est.score(atari_frames["other"])) >= 0.9
+
+
+def test_joint_steps_find_mirrored_and_other_game_novel_too(atari_frames):
+    """NoveltyTrainer(joint_step=True), D's and E/G's steps from one forward pass:
+    the same property as the alternating default's, at the same budget."""
+    est = _fit(atari_frames["train"], joint_step=True)
     heldout = atari_frames["heldout"]
     familiar = est.score(heldout)
     assert auroc(familiar, est.score(heldout.flip(-1))) >= 0.9

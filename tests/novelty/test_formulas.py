@@ -11,6 +11,7 @@ eval mode (no power iteration), as ``score`` does; the losses are pinned in
 eval mode too, so both sides see the same spectral-normalised weights.
 """
 
+import copy
 import math
 
 import pytest
@@ -217,6 +218,49 @@ def test_bigan_losses_are_the_bigan_cross_entropies_with_the_live_networks(shape
     torch.testing.assert_close(losses["loss_discriminator"], expected_d)
     torch.testing.assert_close(losses["loss_generator"], expected_g)
     torch.testing.assert_close(losses["loss_reconstruction"], expected_rec)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_bigan_joint_step_takes_both_gradients_from_one_forward_pass(shape):
+    """NoveltyTrainer(joint_step=True): D's gradient of its cross-entropy and E/G's
+    of theirs plus the cycle term, both from one forward pass with the weights
+    before the step, each clipped to norm 10, then one Adam step per group
+    (betas 0.5, 0.999; D 2e-5, E/G 1.5e-3). The alternating default steps E/G
+    against the D its step left, so its E/G weights differ."""
+    est = make_estimator("bigan", shape, latent_dim=4, hidden=16, channels=CHANNELS, ema_decay=0.0)
+    train, _ = _data(shape)
+    est.update_normalizer(train)
+    ref, alternating = copy.deepcopy(est), copy.deepcopy(est)
+    torch.manual_seed(7)
+    NoveltyTrainer(est, update_normalizer=False, joint_step=True).step(train)
+    torch.manual_seed(7)
+    NoveltyTrainer(alternating, update_normalizer=False).step(train)
+
+    torch.manual_seed(7)
+    losses = ref.train().loss(train)
+    groups = ref.param_groups()
+    (d_params, _), (eg_params, _) = groups["discriminator"], groups["generator"]
+    g_d = torch.autograd.grad(losses["loss_discriminator"], d_params, retain_graph=True)
+    g_eg = torch.autograd.grad(losses["loss_generator"] + losses["loss_reconstruction"], eg_params)
+    for params, grads, lr in ((d_params, g_d, 2e-5), (eg_params, g_eg, 1.5e-3)):
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+        scale = min(1.0, 10.0 / (float(norm) + 1e-6))
+        for p, g in zip(params, grads):
+            p.grad = g * scale
+        torch.optim.Adam(params, lr=lr, betas=(0.5, 0.999)).step()
+    got, want, alt = est.state_dict(), ref.state_dict(), alternating.state_dict()
+    for k in want:
+        torch.testing.assert_close(got[k], want[k], msg=k)
+    eg_keys = [k for k in want if k.startswith(("encoder.", "generator."))]
+    assert any(not torch.allclose(alt[k], want[k]) for k in eg_keys)
+
+
+def test_joint_step_refuses_groups_that_share_a_parameter():
+    est = make_estimator("rnd", (6,), hidden=8)
+    shared = est.param_groups()["predictor"]
+    est.param_groups = lambda: {"a": shared, "b": shared}
+    with pytest.raises(ValueError, match="joint_step=True needs disjoint parameter groups.*share a parameter"):
+        NoveltyTrainer(est, joint_step=True)
 
 
 def _eq5(novelty, reward, **kwargs):

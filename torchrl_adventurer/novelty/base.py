@@ -363,7 +363,14 @@ class NoveltyTrainer:
     normaliser (optional), then, for each parameter group in order
     (adversarial estimators: discriminator first, then encoder / generator),
     recomputes the group's loss terms with the current weights and takes one
-    Adam step on that group only.
+    Adam step on that group only: the alternating updates of Goodfellow et
+    al. 2014 and Donahue et al. 2017, E/G's step against the D that D's step
+    left. With ``joint_step=True`` every group's terms come from one forward
+    pass instead, each group's gradient is taken from it, and then every
+    optimiser steps: simultaneous gradient steps, E/G's against the D before
+    D's step. For the BiGAN that is one forward pass of E, G and D per step
+    instead of two (``benchmarks/estimators.py`` measures both); it is a
+    different update, so the grids' runs used the default.
 
     Args:
         estimator: the estimator to train.
@@ -379,6 +386,8 @@ class NoveltyTrainer:
         max_grad_norm: gradient-norm clip per group (``None``: no clipping).
         max_consecutive_failures: how many :meth:`update` calls in a row may
             meet a non-finite loss or gradient before the trainer gives up.
+        joint_step: one forward pass for every group's loss terms, then
+            every group's step (see above). Default: False, alternating steps.
 
     A non-finite loss or gradient is never stepped on. :meth:`update` then
     rolls the estimator and the optimisers back to where they were before the
@@ -399,6 +408,7 @@ class NoveltyTrainer:
         update_normalizer: bool = True,
         max_grad_norm: float | None = 10.0,
         max_consecutive_failures: int = 10,
+        joint_step: bool = False,
     ):
         if not isinstance(estimator, NoveltyEstimator):
             raise TypeError(f"NoveltyTrainer needs a NoveltyEstimator, got {type(estimator).__name__}")
@@ -414,6 +424,17 @@ class NoveltyTrainer:
         self.update_normalizer = update_normalizer
         self.max_grad_norm = max_grad_norm
         self.groups = estimator.param_groups()
+        self.joint_step = bool(joint_step)
+        if self.joint_step:
+            owner: dict[int, str] = {}
+            for name, (params, _) in self.groups.items():
+                for p in params:
+                    if owner.setdefault(id(p), name) != name:
+                        raise ValueError(
+                            f"joint_step=True needs disjoint parameter groups, but groups {owner[id(p)]!r} and "
+                            f"{name!r} share a parameter: one group's gradient would overwrite the other's; "
+                            "use joint_step=False"
+                        )
         if lr is None:
             lrs = {name: estimator.default_lr.get(name, 1e-4) for name in self.groups}
         elif isinstance(lr, dict):
@@ -468,29 +489,43 @@ class NoveltyTrainer:
         if self.update_normalizer if update_normalizer is None else update_normalizer:
             est.update_normalizer(obs)
         logs: dict[str, float] = {}
-        for name, (params, keys) in self.groups.items():
-            losses = est.loss(obs, terms=keys)
-            total = sum(losses[k] for k in keys)
-            opt = self.optimizers[name]
-            opt.zero_grad(set_to_none=True)
-            total.backward(inputs=params)
-            # the total norm, clipped to max_grad_norm (inf: measured only)
-            gn = nn.utils.clip_grad_norm_(params, self.max_grad_norm if self.max_grad_norm is not None else math.inf)
-            if not (torch.isfinite(total) and torch.isfinite(gn)):
-                est.train(was_training)
-                terms = {k: float(v.detach()) for k, v in losses.items()}
-                raise NonFiniteUpdate(
-                    f"non-finite estimator loss or gradient in group {name!r} (losses {terms}, "
-                    f"gradient norm {float(gn)}): lower the estimator's learning rate or check the inputs"
-                )
-            if self.max_grad_norm is not None:
-                logs[f"grad_norm_{name}"] = float(gn)
-            opt.step()
-            for k, v in losses.items():
-                logs[k] = float(v.detach())
+        groups = list(self.groups.items())
+        try:
+            if self.joint_step:  # one forward pass; every gradient from it, then every step
+                losses = est.loss(obs, terms=dict.fromkeys(k for _, (_, keys) in groups for k in keys))
+                for i, (name, (params, keys)) in enumerate(groups):
+                    self._backward(name, params, keys, losses, logs, retain_graph=i < len(groups) - 1)
+                for name, _ in groups:
+                    self.optimizers[name].step()
+            else:  # each group's terms with the weights the previous group's step left
+                for name, (params, keys) in groups:
+                    losses = est.loss(obs, terms=keys)
+                    self._backward(name, params, keys, losses, logs, retain_graph=False)
+                    self.optimizers[name].step()
+        finally:
+            est.train(was_training)
         est.on_train_step()
-        est.train(was_training)
         return logs
+
+    def _backward(self, name: str, params, keys, losses, logs: dict[str, float], *, retain_graph: bool) -> None:
+        """Group ``name``'s gradient of the sum of its ``keys`` in ``losses``,
+        clipped; its losses and gradient norm go into ``logs``. A non-finite
+        loss or gradient raises :class:`NonFiniteUpdate` before any step."""
+        total = sum(losses[k] for k in keys)
+        self.optimizers[name].zero_grad(set_to_none=True)
+        total.backward(inputs=params, retain_graph=retain_graph)
+        # the total norm, clipped to max_grad_norm (inf: measured only)
+        gn = nn.utils.clip_grad_norm_(params, self.max_grad_norm if self.max_grad_norm is not None else math.inf)
+        if not (torch.isfinite(total) and torch.isfinite(gn)):
+            terms = {k: float(v.detach()) for k, v in losses.items()}
+            raise NonFiniteUpdate(
+                f"non-finite estimator loss or gradient in group {name!r} (losses {terms}, "
+                f"gradient norm {float(gn)}): lower the estimator's learning rate or check the inputs"
+            )
+        if self.max_grad_norm is not None:
+            logs[f"grad_norm_{name}"] = float(gn)
+        for k, v in losses.items():
+            logs[k] = float(v.detach())
 
     def update(
         self,

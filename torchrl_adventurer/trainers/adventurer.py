@@ -145,7 +145,12 @@ class AdventurerTrainer:
         )
         self.optim = torch.optim.Adam(self.loss_fn.parameters(), lr=cfg.lr, eps=1e-5)
         self.estimator_trainer = (
-            NoveltyTrainer(novelty.estimator, lr=cfg.novelty_lr, max_consecutive_failures=cfg.novelty_max_failures)
+            NoveltyTrainer(
+                novelty.estimator,
+                lr=cfg.novelty_lr,
+                max_consecutive_failures=cfg.novelty_max_failures,
+                joint_step=cfg.novelty_joint_step,
+            )
             if novelty
             else None
         )
