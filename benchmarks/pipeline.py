@@ -10,6 +10,10 @@ runs in its own process.
 # single, multi (fork, spawn), async, ray (1, 2)
     python benchmarks/pipeline.py --profile --env multiroom --batches 6 --json results/profile_multiroom.json  \
 # seconds per phase of a batch, per arm
+    python benchmarks/pipeline.py --env multiroom --device cuda --json pipeline_cuda.json  # learner on a GPU
+    python benchmarks/pipeline.py --env multiroom --set collector=async novelty_joint_step=true  # any recipe keys
+
+``--device`` and ``--set`` apply to every recipe run (not to the env-only rows).
 """
 
 from __future__ import annotations
@@ -60,7 +64,13 @@ def _env_only_ale_vector(num_envs: int, batches: int, steps: int) -> dict:
 
 
 def _recipe(
-    novelty: str, num_envs: int, batches: int, steps: int, env: str = "montezuma", collector: list[str] = ()
+    novelty: str,
+    num_envs: int,
+    batches: int,
+    steps: int,
+    env: str = "montezuma",
+    collector: list[str] = (),
+    extra: list[str] = (),
 ) -> dict:
     """The recipe's ``time/sps`` after its last batch; its SPS over the batches
     but the first (``steady_sps``; the first waits for worker processes or Ray
@@ -84,6 +94,7 @@ def _recipe(
                 "checkpoint_every=1000",
                 "obs_norm_warmup=128",  # the warm-up is outside time/sps
                 *collector,
+                *extra,
             ]
         )
         scalars = Path(out) / "csv" / "scalars" / "time"
@@ -103,7 +114,7 @@ PROFILE_ARMS = {
 }
 
 
-def _phases(overrides: list[str], num_envs: int, batches: int, steps: int, env: str) -> dict:
+def _phases(overrides: list[str], num_envs: int, batches: int, steps: int, env: str, extra: list[str] = ()) -> dict:
     """The recipe's seconds per phase of a batch (``time/<phase>_s``, trainers.timing.PHASES),
     averaged over the batches but the first (which waits for the first collection's warm start),
     and the batch's wall time (the sum of the phases plus what no phase covers: logging)."""
@@ -123,6 +134,7 @@ def _phases(overrides: list[str], num_envs: int, batches: int, steps: int, env: 
                 "checkpoint_every=1000",
                 "obs_norm_warmup=128",
                 *overrides,
+                *extra,
             ]
         )
         scalars = Path(out) / "csv" / "scalars" / "time"
@@ -208,6 +220,7 @@ def collectors(env: str, novelty: str, num_envs: int, steps: int, batches: int, 
             "rollout_steps": steps,
             "batches": batches,
             "rounds": rounds,
+            "set": EXTRA,
         },
         "configs": {},
     }
@@ -270,7 +283,13 @@ def _child(spec: dict) -> None:
     print("RESULT " + json.dumps(res))
 
 
+#: recipe keys every recipe run of this invocation gets (``--device``, ``--set``)
+EXTRA: list[str] = []
+
+
 def run(spec: dict) -> dict:
+    if spec["kind"] in ("recipe", "phases") and EXTRA:
+        spec = {**spec, "extra": list(EXTRA)}
     proc = subprocess.run(
         [sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True, cwd=ROOT
     )
@@ -299,16 +318,23 @@ def main(argv: list[str] | None = None) -> dict:
     )
     p.add_argument("--novelty", default="bigan", help="--collectors: the estimator")
     p.add_argument("--rounds", type=int, default=2, help="--collectors: alternating rounds")
+    p.add_argument("--device", default=None, help="the recipe runs' device (cpu, cuda): the learner's, envs on CPU")
+    p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="recipe keys for every recipe run")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
         _child(json.loads(args.child))
         return {}
+    EXTRA[:] = [*([f"device={args.device}"] if args.device else []), *args.set]
+    if EXTRA:  # a bad key fails here, before any run starts
+        from torchrl_adventurer.config import parse_overrides
+
+        parse_overrides(list(EXTRA))
     if args.profile:
         steps, envs = (32, 4) if args.quick else (128, 16)
         batches = args.batches or (2 if args.quick else 6)
         res = {
-            "settings": {"env": args.env, "num_envs": envs, "rollout_steps": steps, "batches": batches},
+            "settings": {"env": args.env, "num_envs": envs, "rollout_steps": steps, "batches": batches, "set": EXTRA},
             "command": "python benchmarks/pipeline.py " + " ".join(argv if argv is not None else sys.argv[1:]),
             "arms": {
                 name: run(
@@ -354,6 +380,7 @@ def main(argv: list[str] | None = None) -> dict:
             "batches": batches,
             "num_envs": envs,
             "ppo": "4 epochs x 4 minibatches",
+            "set": EXTRA,
         }
     }
     res["env_only"] = run({"kind": "env_only", "num_envs": envs, "batches": batches, "steps": steps, "env": args.env})

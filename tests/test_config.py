@@ -17,6 +17,7 @@ import textwrap
 import typing
 
 import pytest
+import torch
 
 from torchrl_adventurer import config
 from torchrl_adventurer.config import PPOConfig, parse_cli, parse_overrides
@@ -81,6 +82,8 @@ VALIDATE_CASES = [
         r"the batch \(num_envs \* rollout_steps = 1024\) must split into num_minibatches=3",
     ),
     ("device", ["device=tpu"], r"device='tpu' must be cpu or cuda"),
+    ("cuda_with_workers", ["device=cuda", "collector=multi"], r"device=cuda runs with collector=single and resettable"),
+    ("cuda_missing", ["device=cuda:0"], r"device=cuda:0 but torch sees no CUDA GPU .*or device=cpu"),
     ("episodic_without_novelty", ["novelty=none", "episodic=product"], r"episodic=product combines an episodic bonus"),
     ("episodic_product_ensemble", ["novelty=bigan+rnd", "episodic=product"], r"needs non-negative.*set episodic=sum"),
     ("episodic_ridge", ["episodic_ridge=0"], r"episodic_ridge must be positive, got 0"),
@@ -118,6 +121,12 @@ PARSE_OVERRIDES_CASES = [
 ]
 CASES = {"validate": VALIDATE_CASES, "_convert": CONVERT_CASES, "parse_overrides": PARSE_OVERRIDES_CASES}
 ALL_CASES = [case for cases in CASES.values() for case in cases]
+
+
+@pytest.fixture(autouse=True)
+def _no_gpu(monkeypatch):
+    """The config's errors as on a machine without a GPU, wherever the suite runs."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
 
 
 @pytest.mark.parametrize(("overrides", "message"), [pytest.param(o, m, id=i) for i, o, m in ALL_CASES])

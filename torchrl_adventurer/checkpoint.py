@@ -40,6 +40,8 @@ def rng_state() -> dict:
             "cached": float(np_state[4]),
         },
         "python": list(random.getstate()[1]),
+        # device=cuda draws minibatch orders and estimator noise on the GPU
+        **({"cuda": list(torch.cuda.get_rng_state_all())} if torch.cuda.is_available() else {}),
     }
 
 
@@ -49,6 +51,8 @@ def set_rng_state(state: dict) -> None:
     np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
     py = state["python"]
     random.setstate((3, tuple(py), None))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
 
 
 def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:

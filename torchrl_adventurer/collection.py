@@ -203,7 +203,7 @@ def make_collector(
             frames_per_batch=frames_per_batch,
             total_frames=total_frames,
             device=device,
-            storing_device="cpu",
+            storing_device=device,  # the batch lands where the learner works on it
             env_device="cpu",
             auto_register_policy_transforms=False,
         )

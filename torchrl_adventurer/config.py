@@ -140,7 +140,11 @@ class PPOConfig:
     num_workers_per_collector: int = 1
     """``collector=ray``: env processes per remote collector (a ``ParallelEnv``; learner-side scoring only)"""
     device: str = "cpu"
-    """cpu or cuda (models and updates; envs stay on CPU)"""
+    """cpu or cuda (``cuda:N``): the policy, the critic, the estimator, the
+    normalisers and every update on that device, the envs on CPU; a batch is
+    collected onto the device (one observation and one action transfer per
+    env step) and stays there. cuda runs with ``collector=single`` and
+    ``resettable=false``"""
     # ---- novelty / intrinsic reward
     novelty: str = "bigan"
     """novelty estimator by registry name, registry names joined by ``+`` for an ensemble of them
@@ -374,6 +378,20 @@ class PPOConfig:
             )
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             errs.append(f"device={self.device!r} must be cpu or cuda")
+        elif self.device != "cpu":
+            import torch
+
+            if self.collector != "single" or self.resettable:
+                errs.append(
+                    f"device={self.device} runs with collector=single and resettable=false: the learner scores each "
+                    "batch on the GPU, while worker processes and the resettable premise score in the CPU envs"
+                )
+            elif not torch.cuda.is_available():
+                errs.append(
+                    f"device={self.device} but torch sees no CUDA GPU (torch {torch.__version__}, "
+                    f"built for CUDA {torch.version.cuda}): install a CUDA build of torch on a GPU machine, "
+                    "or device=cpu"
+                )
         if errs:
             raise ValueError("bad config: " + "; ".join(errs))
 

@@ -65,7 +65,7 @@ def elliptical_bonus(phi: torch.Tensor, ridge: float) -> torch.Tensor:
     """
     d = phi.shape[-1]
     out = []
-    cov = ridge * torch.eye(d, dtype=phi.dtype)
+    cov = ridge * torch.eye(d, dtype=phi.dtype, device=phi.device)
     for p in phi:
         out.append(p @ torch.linalg.solve(cov, p))
         cov = cov + torch.outer(p, p)
@@ -190,19 +190,22 @@ class EpisodicNovelty(Transform):
             )
         phi = phi.float()
         if self.max_dim is not None and phi.shape[1] > self.max_dim:
-            if self._projection is None or self._projection.shape[0] != phi.shape[1]:
-                g = torch.Generator().manual_seed(self.seed)
-                self._projection = torch.randn(phi.shape[1], self.max_dim, generator=g) / self.max_dim**0.5
-            phi = phi @ self._projection
+            proj = self._projection
+            if proj is None or proj.shape[0] != phi.shape[1] or proj.device != phi.device:
+                g = torch.Generator().manual_seed(self.seed)  # drawn on the CPU: the same matrix on every device
+                proj = torch.randn(phi.shape[1], self.max_dim, generator=g) / self.max_dim**0.5
+                self._projection = proj = proj.to(phi.device)
+            phi = phi @ proj
         return phi
 
-    def _fresh(self, n: int, d: int) -> torch.Tensor:
-        return torch.eye(d).div_(self.ridge).expand(n, d, d).clone()
+    def _fresh(self, n: int, d: int, device: torch.device | None = None) -> torch.Tensor:
+        return torch.eye(d, device=device).div_(self.ridge).expand(n, d, d).clone()
 
-    def _state(self, n: int, d: int) -> torch.Tensor:
+    def _state(self, n: int, d: int, device: torch.device | None = None) -> torch.Tensor:
+        # on the embedding's device: the estimator's (the learner's GPU, with device=cuda)
         if self._cov_inv is None:
-            self._cov_inv = self._fresh(n, d)
-            self._starts = torch.ones(n, dtype=torch.bool)
+            self._cov_inv = self._fresh(n, d, device)
+            self._starts = torch.ones(n, dtype=torch.bool, device=device)
         elif self._cov_inv.shape != (n, d, d):
             raise ValueError(
                 f"EpisodicNovelty holds the episodes of {self._cov_inv.shape[0]} envs with {self._cov_inv.shape[-1]}-d "
@@ -220,10 +223,11 @@ class EpisodicNovelty(Transform):
         shape = tensordict_reset.batch_size
         phi = self.embed(tensordict_reset.get(self.in_keys[0]), shape)
         n, d = phi.shape
-        cov_inv = self._state(n, d)
+        cov_inv = self._state(n, d, phi.device)
         mask = None if tensordict is None else tensordict.get("_reset", None)
         mask = torch.ones(n, dtype=torch.bool) if mask is None else mask.reshape(n, -1).any(-1)
-        cov_inv[mask] = self._fresh(int(mask.sum()), d)
+        mask = mask.to(phi.device)
+        cov_inv[mask] = self._fresh(int(mask.sum()), d, phi.device)
         b = elliptical_update(cov_inv, phi, mask) * mask
         tensordict_reset.set(self.out_keys[0], b.reshape(*shape, 1))
         return tensordict_reset
@@ -231,7 +235,7 @@ class EpisodicNovelty(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         shape = next_tensordict.batch_size
         phi = self.embed(next_tensordict.get(self.in_keys[0]), shape)
-        b = elliptical_update(self._state(*phi.shape), phi)
+        b = elliptical_update(self._state(*phi.shape, phi.device), phi)
         next_tensordict.set(self.out_keys[0], b.reshape(*shape, 1))
         return next_tensordict
 
@@ -253,21 +257,21 @@ class EpisodicNovelty(Transform):
         n = torch.Size(envs).numel()
         flat = td.reshape(n, steps)
         phi_next = self.embed(flat.get(("next", *key)), flat.batch_size).view(n, steps, -1)
-        d = phi_next.shape[-1]
-        cov_inv = self._state(n, d)
-        done = flat.get(("next", "done")).reshape(n, steps)
+        d, device = phi_next.shape[-1], phi_next.device
+        cov_inv = self._state(n, d, device)
+        done = flat.get(("next", "done")).reshape(n, steps).to(device)
         # s_t starts an episode where the previous step ended one (or the previous call's last step did)
         starts = torch.cat([self._starts.view(n, 1), done[:, :-1]], 1)
         where = starts.nonzero()
-        phi_root = torch.zeros(n, steps, d)
+        phi_root = torch.zeros(n, steps, d, device=device)
         if where.numel():  # the reset states' embeddings, in one call
             root = flat.get(key)[where[:, 0], where[:, 1]]
             phi_root[where[:, 0], where[:, 1]] = self.embed(root, torch.Size([where.shape[0]]))
-        out = torch.empty(n, steps)
+        out = torch.empty(n, steps, device=device)
         for t in range(steps):
             if starts[:, t].any():  # a fresh C with phi(s_t) folded in
                 idx = starts[:, t].nonzero().squeeze(-1)
-                fresh = self._fresh(idx.numel(), d)
+                fresh = self._fresh(idx.numel(), d, device)
                 elliptical_update(fresh, phi_root[idx, t])
                 cov_inv[idx] = fresh
             out[:, t] = elliptical_update(cov_inv, phi_next[:, t])

@@ -104,6 +104,8 @@ class AdventurerTrainer:
         self.actor, self.critic, loss_critic = (m.to(cfg.device) for m in models)
         self.obs_norms = observation_norms(self.actor)  # policy_obs_norm: folded in after each update
         self.novelty = novelty = make_novelty(cfg.novelty, spec_env.observation_spec, task, **cfg.estimator_kwargs())
+        if novelty:  # on the learner's device: with a GPU, only the learner scores (PPOConfig checks it)
+            novelty.to(cfg.device)
         action_spec = spec_env.action_spec
         spec_env.close()
         self.episodic = self.combined = self.embedding = None
@@ -122,7 +124,9 @@ class AdventurerTrainer:
             IntrinsicRewardNorm([signal, K.REWARD], decay=decay)
             if cfg.intrinsic_norm == "eq5"
             else IntrinsicReturnNorm([signal], gamma=cfg.gamma_int, decay=decay)
-        )
+        ).to(cfg.device)
+        if self.combined is not None:
+            self.combined.to(cfg.device)
 
         # loss, two-stream advantage, optimisers
         self.loss_fn = ClipPPOLoss(

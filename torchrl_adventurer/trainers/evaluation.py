@@ -14,6 +14,9 @@ def evaluate_policy(actor, env: EnvBase, *, max_steps: int = 1000) -> dict[str, 
     """One episode of the deterministic policy (mode of the action distribution),
     capped at ``max_steps``: ``eval/episode_return``, ``eval/episode_length``
     and, where the env reports it, ``eval/success``."""
+    device = next(actor.parameters()).device
+    if device.type != "cpu":  # a GPU policy acting in a CPU env: observations over, actions back
+        policy, actor = actor, lambda td: policy(td.to(device)).to(env.device)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.rollout(max_steps, actor, break_when_any_done=True)
     nxt = td.get("next")

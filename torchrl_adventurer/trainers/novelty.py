@@ -49,9 +49,9 @@ def warm_up_normalizer(novelty: NoveltyTransform, env: EnvBase, *, steps_per_env
         total_frames=n * steps_per_env,
         auto_register_policy_transforms=False,
     )
-    done = 0
+    done, device = 0, next(novelty.estimator.parameters()).device
     for batch in collector:
-        novelty.estimator.update_normalizer(novelty.visited_states(batch))
+        novelty.estimator.update_normalizer(novelty.visited_states(batch).to(device))
         done += batch.numel()
     collector.shutdown()
     return done
