@@ -18,6 +18,13 @@
 # that nothing else wants, so the test suite (and Ray's workers, which Ray starts at nice 15) run at full speed
 # beside them.
 set -euo pipefail
+# Linux puts each session's processes in one scheduling group (autogroup) and shares the CPU fairly between the
+# groups, whatever their processes' nice values: beside a shell's foreground work, lanes at nice 19 in a group of
+# nice 0 took half the CPU. So the lanes run in a session of their own, whose group gets nice 19 as well.
+if [ "${RUN_GRID_OWN_SESSION:-}" != 1 ]; then
+    RUN_GRID_OWN_SESSION=1 exec setsid -w bash "$0" "$@"
+fi
+if [ -w /proc/self/autogroup ]; then echo 19 > /proc/self/autogroup || true; fi
 cd "$(dirname "$0")/.."
 repo=$(pwd)
 tree=$(mktemp -d /tmp/grid_tree.XXXX)
