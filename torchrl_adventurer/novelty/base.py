@@ -495,12 +495,14 @@ class NoveltyTrainer:
                 losses = est.loss(obs, terms=dict.fromkeys(k for _, (_, keys) in groups for k in keys))
                 for i, (name, (params, keys)) in enumerate(groups):
                     self._backward(name, params, keys, losses, logs, retain_graph=i < len(groups) - 1)
+                logs.update({k: float(v.detach()) for k, v in losses.items()})
                 for name, _ in groups:
                     self.optimizers[name].step()
             else:  # each group's terms with the weights the previous group's step left
                 for name, (params, keys) in groups:
                     losses = est.loss(obs, terms=keys)
                     self._backward(name, params, keys, losses, logs, retain_graph=False)
+                    logs.update({k: float(v.detach()) for k, v in losses.items()})
                     self.optimizers[name].step()
         finally:
             est.train(was_training)
@@ -509,7 +511,7 @@ class NoveltyTrainer:
 
     def _backward(self, name: str, params, keys, losses, logs: dict[str, float], *, retain_graph: bool) -> None:
         """Group ``name``'s gradient of the sum of its ``keys`` in ``losses``,
-        clipped; its losses and gradient norm go into ``logs``. A non-finite
+        clipped; its gradient norm goes into ``logs``. A non-finite
         loss or gradient raises :class:`NonFiniteUpdate` before any step."""
         total = sum(losses[k] for k in keys)
         self.optimizers[name].zero_grad(set_to_none=True)
@@ -524,8 +526,6 @@ class NoveltyTrainer:
             )
         if self.max_grad_norm is not None:
             logs[f"grad_norm_{name}"] = float(gn)
-        for k, v in losses.items():
-            logs[k] = float(v.detach())
 
     def update(
         self,
