@@ -16,7 +16,8 @@
 # multiroom_procedural_symbolic; with collector=async, under <env>[...]_async). Logs: runs/grid/lane_A.log,
 # lane_B.log. Stop a lane after its current cell: touch runs/grid/stop_A (or stop_B). The lanes run at nice 19: they take the CPU
 # that nothing else wants, so the test suite (and Ray's workers, which Ray starts at nice 15) run at full speed
-# beside them.
+# beside them. To resume a grid in the tree it started from (after a reboot killed the lanes, say), name that tree:
+# RUN_GRID_TREE=/tmp/grid_tree.XXXX bash scripts/run_grid.sh "..." "..." (it is then kept at the end).
 set -euo pipefail
 # Linux puts each session's processes in one scheduling group (autogroup) and shares the CPU fairly between the
 # groups, whatever their processes' nice values: beside a shell's foreground work, lanes at nice 19 in a group of
@@ -27,8 +28,15 @@ fi
 if [ -w /proc/self/autogroup ]; then echo 19 > /proc/self/autogroup || true; fi
 cd "$(dirname "$0")/.."
 repo=$(pwd)
-tree=$(mktemp -d /tmp/grid_tree.XXXX)
-git worktree add -f "$tree" HEAD --detach > /dev/null
+if [ -n "${RUN_GRID_TREE:-}" ]; then
+    tree=$RUN_GRID_TREE
+    if ! git worktree list --porcelain | grep -qx "worktree $tree"; then
+        echo "RUN_GRID_TREE=$tree is not a worktree of $repo (git worktree list names them)" >&2; exit 2
+    fi
+else
+    tree=$(mktemp -d /tmp/grid_tree.XXXX)
+    git worktree add -f "$tree" HEAD --detach > /dev/null
+fi
 ln -sfn "$repo/.venv" "$tree/.venv"
 mkdir -p runs/grid
 
@@ -56,4 +64,4 @@ lane() {
 lane A "${1:-}" &
 lane B "${2:-}" &
 wait
-git worktree remove --force "$tree"
+if [ -z "${RUN_GRID_TREE:-}" ]; then git worktree remove --force "$tree"; fi
