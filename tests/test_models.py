@@ -1,10 +1,11 @@
 """make_models: the PPO loss runs the shared Atari trunk once per minibatch."""
 
+import pytest
 import torch
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_adventurer.envs.factory import make_env
-from torchrl_adventurer.models import make_models
+from torchrl_adventurer.models import ImageTrunk, make_models
 from torchrl_adventurer.objectives import DualGAE
 
 
@@ -79,3 +80,39 @@ def test_policy_obs_norm_is_one_normaliser_that_actor_and_critic_share():
     fresh.critic.load_state_dict(models.critic.state_dict())
     assert torch.equal(fresh.critic(td.clone())["state_value"], after)
     assert observation_norms(make_models(env.observation_spec, env.action_spec, image_key=None).actor) == []
+
+
+def test_bfloat16_trunk_returns_float32_features_close_to_the_float32_trunks():
+    """ImageTrunk(compute_dtype=bfloat16): the same weights, the convs under
+    autocast; float32 features within bfloat16's rounding of the float32 trunk's,
+    and float32 gradients on the float32 weights."""
+    torch.manual_seed(0)
+    exact = ImageTrunk((4, 84, 84))
+    half = ImageTrunk((4, 84, 84), compute_dtype=torch.bfloat16)
+    half.load_state_dict(exact.state_dict())
+    frames = torch.randint(0, 256, (8, 4, 84, 84), dtype=torch.uint8)
+    want, got = exact(frames), half(frames)
+    assert got.dtype == torch.float32 and got.shape == want.shape
+    assert not torch.equal(got, want)  # bfloat16 really computed it
+    assert (got - want).abs().max() <= 0.02 * want.abs().max()
+    got.sum().backward()
+    assert all(p.dtype == torch.float32 and p.grad.dtype == torch.float32 for p in half.parameters())
+
+
+def test_compute_dtype_other_than_float32_or_bfloat16_is_refused():
+    with pytest.raises(ValueError, match="compute_dtype must be None, torch.float32 or torch.bfloat16"):
+        ImageTrunk((4, 84, 84), compute_dtype=torch.float16)
+
+
+def test_make_models_gives_the_trunk_its_compute_dtype():
+    env = make_env("montezuma", num_envs=2, seed=0)
+    actor, critic, _ = make_models(
+        env.observation_spec, env.action_spec, image_key="pixels", compute_dtype=torch.bfloat16
+    )
+    with torch.no_grad():
+        td = env.rollout(3, actor)
+    env.close()
+    (trunk,) = [m for m in actor.modules() if isinstance(m, ImageTrunk)]
+    assert trunk.compute_dtype is torch.bfloat16
+    assert td["action_log_prob"].dtype == torch.float32 and td["logits"].dtype == torch.float32
+    assert td["hidden"].dtype == torch.float32

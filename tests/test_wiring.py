@@ -7,6 +7,7 @@ import torch
 from test_recipe import SMALL_NETS, TINY
 from test_resume import _catch
 
+from torchrl_adventurer.models import ImageTrunk
 from torchrl_adventurer.novelty import BiGANNovelty, GAEXNovelty, RNDNovelty, VAENovelty
 from torchrl_adventurer.trainers import adventurer as trainer_module
 
@@ -67,6 +68,24 @@ def test_novelty_joint_step_reaches_the_estimators_trainer(tmp_path, monkeypatch
     _main(trainer_module, tmp_path, "env=multiroom", "novelty=bigan", "novelty_joint_step=true", "total_frames=64")
     (trainer,) = caught["NoveltyTrainer"]
     assert trainer.joint_step is True and all(opt.state for opt in trainer.optimizers.values())
+
+
+def test_compute_dtype_reaches_the_trunk_and_the_estimators_trainer(tmp_path, monkeypatch):
+    caught: dict[str, list] = {}
+    _catch(monkeypatch, trainer_module, "NoveltyTrainer", caught)
+    make_models, built = trainer_module.make_models, []
+
+    def spy(*args, **kwargs):
+        built.append(make_models(*args, **kwargs))
+        return built[-1]
+
+    monkeypatch.setattr(trainer_module, "make_models", spy)
+    _main(trainer_module, tmp_path, "env=multiroom", "novelty=bigan", "compute_dtype=bfloat16", "total_frames=64")
+    (trainer,) = caught["NoveltyTrainer"]
+    assert trainer.compute_dtype is torch.bfloat16 and all(opt.state for opt in trainer.optimizers.values())
+    ((actor, _, _),) = built
+    (trunk,) = [m for m in actor.modules() if isinstance(m, ImageTrunk)]
+    assert trunk.compute_dtype is torch.bfloat16
 
 
 def test_ppo_moves_the_actor_and_critic(tmp_path, monkeypatch):

@@ -28,6 +28,7 @@ GROUPS = {
         "ray_address",
         "num_workers_per_collector",
         "device",
+        "compute_dtype",
     ),
     "novelty": (
         "novelty",
@@ -145,6 +146,15 @@ class PPOConfig:
     collected onto the device (one observation and one action transfer per
     env step) and stays there. cuda runs with ``collector=single`` and
     ``resettable=false``"""
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
+    """``bfloat16``: the policy's conv trunk (in collection and in the PPO
+    update) and the estimator's training steps compute under
+    ``torch.autocast`` in bfloat16, while weights, optimiser states, heads,
+    log-probabilities, values, novelty scores and every normaliser stay float32
+    (``ImageTrunk``, ``NoveltyTrainer``); about 2x on the Atari trunk's update and
+    1.4x on a BiGAN step with AVX-512 BF16 (on a CPU without it bfloat16 is
+    emulated, and slower). The robotics MLPs are float32 either way. What the
+    grids ran: float32"""
     # ---- novelty / intrinsic reward
     novelty: str = "bigan"
     """novelty estimator by registry name, registry names joined by ``+`` for an ensemble of them

@@ -59,15 +59,30 @@ class ImageTrunk(nn.Module):
     (MiniGrid's 28 x 28 egocentric view), then a linear layer to ``out``.
     ``channels=None`` picks Mnih et al.'s (32, 64, 64) from 36 px up and half of
     it below, with ``out`` halved too: a 7 x 7-cell view holds far less than an
-    Atari frame, and the half-width trunk let the MiniGrid recipe run faster."""
+    Atari frame, and the half-width trunk let the MiniGrid recipe run faster.
+
+    ``compute_dtype=torch.bfloat16`` runs the convs and the linear layer under
+    ``torch.autocast`` (weights and gradients stay float32) and returns float32
+    features, so the heads, log-probabilities and values downstream are float32
+    as before; on a CPU with AVX-512 BF16 the trunk's forward and backward are
+    about 2x faster (``benchmarks/pipeline.py``). ``None``: float32 throughout.
+
+        >>> trunk = ImageTrunk((4, 84, 84), compute_dtype=torch.bfloat16)
+        >>> trunk(torch.zeros(2, 4, 84, 84, dtype=torch.uint8)).dtype
+        torch.float32
+    """
 
     def __init__(
         self,
         in_shape: tuple[int, int, int] = (4, 84, 84),
         out: int | None = None,
         channels: tuple[int, int, int] | None = None,
+        compute_dtype: torch.dtype | None = None,
     ):
         super().__init__()
+        if compute_dtype not in (None, torch.float32, torch.bfloat16):
+            raise ValueError(f"compute_dtype must be None, torch.float32 or torch.bfloat16, got {compute_dtype}")
+        self.compute_dtype = None if compute_dtype == torch.float32 else compute_dtype
         c, h, w = in_shape
         small = min(h, w) < 36
         channels = channels or ((16, 32, 32) if small else (32, 64, 64))
@@ -87,7 +102,12 @@ class ImageTrunk(nn.Module):
         x = pixels.reshape(-1, *pixels.shape[-3:]).float()
         if pixels.dtype == torch.uint8:  # float frames (ToTensorImage's) are in [0, 1] already
             x = x.div_(255.0)
-        return self.net(x.contiguous(memory_format=torch.channels_last)).reshape(*batch, -1)
+        x = x.contiguous(memory_format=torch.channels_last)
+        if self.compute_dtype is None:
+            return self.net(x).reshape(*batch, -1)
+        with torch.autocast(x.device.type, dtype=self.compute_dtype):
+            y = self.net(x)
+        return y.float().reshape(*batch, -1)
 
 
 def _orthogonal(module: nn.Module, gain: float) -> nn.Module:
@@ -119,6 +139,7 @@ def make_models(
     image_key: NestedKey | None = None,
     hidden: int = 256,
     obs_norm: bool = False,
+    compute_dtype: torch.dtype | None = None,
 ) -> ActorCritic:
     """Returns ``ActorCritic(actor, critic, loss_critic)``. The critic writes
     ``state_value_ext``, ``state_value_int`` and ``state_value`` (both, for ``ClipPPOLoss``).
@@ -131,6 +152,8 @@ def make_models(
     shared :class:`~torchrl_adventurer.novelty.RunningObsNorm` (clipped to
     +-5, as SB3's ``VecNormalize``), whose statistics the trainer folds each
     batch into after its update (:func:`observation_norms` finds it).
+    ``compute_dtype`` is the conv trunk's (:class:`ImageTrunk`); the MLPs are
+    always float32.
 
         >>> from torchrl.objectives import ClipPPOLoss
         >>> from torchrl_adventurer.envs.factory import make_env
@@ -141,7 +164,7 @@ def make_models(
     if image_key is not None:
         n_actions = int(action_spec.space.n)
         shape = tuple(observation_spec[image_key].shape[-3:])
-        trunk = ImageTrunk(shape)
+        trunk = ImageTrunk(shape, compute_dtype=compute_dtype)
         common = TensorDictModule(trunk, in_keys=[image_key], out_keys=["hidden"])
         policy_head = TensorDictModule(
             _orthogonal(nn.Linear(trunk.out_features, n_actions), 0.01), in_keys=["hidden"], out_keys=["logits"]

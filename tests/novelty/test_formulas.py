@@ -255,6 +255,41 @@ def test_bigan_joint_step_takes_both_gradients_from_one_forward_pass(shape):
     assert any(not torch.allclose(alt[k], want[k]) for k in eg_keys)
 
 
+@pytest.mark.parametrize("joint_step", [False, True])
+def test_bfloat16_step_is_the_float32_step_within_bfloat16_rounding(joint_step):
+    """NoveltyTrainer(compute_dtype=bfloat16): the loss terms computed under
+    autocast from the same weights, logged in float32 within 2 % of the float32
+    step's; the weights, their gradients and Adam's state stay float32, and the
+    step agrees: Adam's first step moves each weight by lr times the sign of its
+    gradient, so a gradient entry near 0 may flip, and nearly all may not."""
+    shape = (1, 20, 20)
+    est = make_estimator("bigan", shape, latent_dim=4, hidden=16, channels=CHANNELS, ema_decay=0.0)
+    train, _ = _data(shape)
+    est.update_normalizer(train)
+    before, exact = copy.deepcopy(est), copy.deepcopy(est)
+    torch.manual_seed(7)
+    logs = NoveltyTrainer(est, update_normalizer=False, joint_step=joint_step, compute_dtype=torch.bfloat16).step(train)
+    torch.manual_seed(7)
+    want = NoveltyTrainer(exact, update_normalizer=False, joint_step=joint_step).step(train)
+    assert logs.keys() == want.keys() and logs != want  # bfloat16 really computed them
+    for k in ("loss_discriminator", "loss_generator", "loss_reconstruction"):
+        assert logs[k] == pytest.approx(want[k], rel=0.02), k
+    got, ref, start = est.state_dict(), exact.state_dict(), before.state_dict()
+    agree = total = 0
+    for k, v in got.items():
+        assert v.dtype == ref[k].dtype, k
+        if v.is_floating_point():
+            moved = ref[k] != start[k]
+            agree += int(((v - start[k]).sign() == (ref[k] - start[k]).sign())[moved].sum())
+            total += int(moved.sum())
+    assert total > 1000 and agree / total >= 0.95
+
+
+def test_trainer_compute_dtype_other_than_float32_or_bfloat16_is_refused():
+    with pytest.raises(ValueError, match="compute_dtype must be None, torch.float32 or torch.bfloat16"):
+        NoveltyTrainer(make_estimator("rnd", (6,), hidden=8), compute_dtype=torch.float16)
+
+
 def test_joint_step_refuses_groups_that_share_a_parameter():
     est = make_estimator("rnd", (6,), hidden=8)
     shared = est.param_groups()["predictor"]

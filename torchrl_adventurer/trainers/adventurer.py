@@ -99,7 +99,11 @@ class AdventurerTrainer:
         spec_env = make_env(cfg.env, seed=cfg.seed, **env_kwargs)
         image_key = task.obs_key if task.image else None
         models = make_models(
-            spec_env.observation_spec, spec_env.action_spec, image_key=image_key, obs_norm=cfg.policy_obs_norm
+            spec_env.observation_spec,
+            spec_env.action_spec,
+            image_key=image_key,
+            obs_norm=cfg.policy_obs_norm,
+            compute_dtype=getattr(torch, cfg.compute_dtype),
         )
         self.actor, self.critic, loss_critic = (m.to(cfg.device) for m in models)
         self.obs_norms = observation_norms(self.actor)  # policy_obs_norm: folded in after each update
@@ -154,6 +158,7 @@ class AdventurerTrainer:
                 lr=cfg.novelty_lr,
                 max_consecutive_failures=cfg.novelty_max_failures,
                 joint_step=cfg.novelty_joint_step,
+                compute_dtype=getattr(torch, cfg.compute_dtype),
             )
             if novelty
             else None
