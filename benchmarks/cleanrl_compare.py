@@ -14,8 +14,10 @@ or ``--cuda False`` for the argparse versions). The issue named CleanRL commit
 fe8d8a0; the copies at hand were ``ppo_atari_envpool.py`` at 71eb95f and
 ``ppo_rnd_envpool.py`` at 58318ec (the results JSON records what was run). Our recipe runs
 ``env=montezuma num_envs=16 rollout_steps=128`` with ``novelty=none``, ``rnd``
-and ``bigan``. Every run does ``--iterations`` batches of 2,048 steps, the
-five one after another, nothing else on the machine.
+and ``bigan``, and again for each ``--variant LABEL=KEY=VALUE[,KEY=VALUE...]``
+with those recipe keys (rows ``ours_<arm>_<LABEL>``), e.g.
+``--variant bf16=compute_dtype=bfloat16``. Every run does ``--iterations``
+batches of 2,048 steps, one after another, nothing else on the machine.
 
 SPS: our ``time/sps`` (collection and updates, the normaliser warm-up
 excluded); CleanRL's rate over its iterations after the first (its printed
@@ -74,7 +76,7 @@ def cleanrl_sps(python: str, script: Path, iterations: int) -> dict:
     return {"sps": (k2 - k1) * STEPS_PER_BATCH / (t2 - t1), "printed_sps_last": prints[-1], "iterations": len(prints)}
 
 
-def ours_sps(novelty: str, iterations: int) -> dict:
+def ours_sps(novelty: str, iterations: int, keys: tuple[str, ...] = ()) -> dict:
     from torchrl_adventurer.plotting import read_scalar
 
     with tempfile.TemporaryDirectory() as out:
@@ -88,6 +90,7 @@ def ours_sps(novelty: str, iterations: int) -> dict:
             "progress=false",
             "eval_every=0",
             "checkpoint_every=100000",
+            *keys,
         ]
         subprocess.run(
             [sys.executable, str(ROOT / "recipes" / "ppo_adventurer.py"), *args],
@@ -96,7 +99,18 @@ def ours_sps(novelty: str, iterations: int) -> dict:
             capture_output=True,
         )
         rows = read_scalar(out, "time/sps")
-    return {"sps": float(rows[-1, 1]), "iterations": len(rows)}
+    return {"sps": float(rows[-1, 1]), "iterations": len(rows), **({"keys": list(keys)} if keys else {})}
+
+
+def parse_variant(text: str) -> tuple[str, tuple[str, ...]]:
+    """``LABEL=KEY=VALUE[,KEY=VALUE...]`` -> ``(LABEL, ("KEY=VALUE", ...))``."""
+    label, _, keys = text.partition("=")
+    pairs = tuple(k for k in keys.split(",") if k)
+    if not label.isidentifier() or not pairs or not all("=" in k for k in pairs):
+        raise argparse.ArgumentTypeError(
+            f"--variant {text!r}: write LABEL=KEY=VALUE[,KEY=VALUE...], e.g. bf16=compute_dtype=bfloat16"
+        )
+    return label, pairs
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -112,6 +126,14 @@ def main(argv: list[str] | None = None) -> dict:
         "--cleanrl-commits",
         default="",
         help="what was run, recorded in the JSON (e.g. 'ppo_atari_envpool 71eb95f, ppo_rnd_envpool 58318ec')",
+    )
+    p.add_argument(
+        "--variant",
+        type=parse_variant,
+        action="append",
+        default=[],
+        metavar="LABEL=KEY=VALUE[,KEY=VALUE...]",
+        help="our three arms again with these recipe keys, rows ours_<arm>_<LABEL>",
     )
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
@@ -130,12 +152,20 @@ def main(argv: list[str] | None = None) -> dict:
         "ours_ppo_rnd": ours_sps("rnd", args.iterations),
         "ours_ppo_adventurer": ours_sps("bigan", args.iterations),
     }
-    res["ratios"] = {
-        "ours_ppo / cleanrl_ppo": res["ours_ppo"]["sps"] / res["cleanrl_ppo"]["sps"],
-        "ours_ppo_rnd / cleanrl_ppo_rnd": res["ours_ppo_rnd"]["sps"] / res["cleanrl_ppo_rnd"]["sps"],
-        "ours_ppo_adventurer / cleanrl_ppo_rnd": res["ours_ppo_adventurer"]["sps"] / res["cleanrl_ppo_rnd"]["sps"],
-        "ours_ppo_adventurer / ours_ppo_rnd": res["ours_ppo_adventurer"]["sps"] / res["ours_ppo_rnd"]["sps"],
-    }
+    for label, keys in args.variant:
+        for arm, novelty in (("ppo", "none"), ("ppo_rnd", "rnd"), ("ppo_adventurer", "bigan")):
+            res[f"ours_{arm}_{label}"] = ours_sps(novelty, args.iterations, keys)
+    res["ratios"] = {}
+    for suffix in ("", *(f"_{label}" for label, _ in args.variant)):
+        ppo, rnd, adv = (res[f"ours_{arm}{suffix}"]["sps"] for arm in ("ppo", "ppo_rnd", "ppo_adventurer"))
+        res["ratios"].update(
+            {
+                f"ours_ppo{suffix} / cleanrl_ppo": ppo / res["cleanrl_ppo"]["sps"],
+                f"ours_ppo_rnd{suffix} / cleanrl_ppo_rnd": rnd / res["cleanrl_ppo_rnd"]["sps"],
+                f"ours_ppo_adventurer{suffix} / cleanrl_ppo_rnd": adv / res["cleanrl_ppo_rnd"]["sps"],
+                f"ours_ppo_adventurer{suffix} / ours_ppo_rnd{suffix}": adv / rnd,
+            }
+        )
     print(json.dumps(res, indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))

@@ -6,7 +6,8 @@
 Inputs: the newest Atari frame (1 x 84 x 84 uint8) and FetchPickAndPlace-sized
 vectors (31 floats), batch 256, default estimator settings. ``score`` runs under
 ``torch.inference_mode``; ``train`` is one ``NoveltyTrainer.step``
-(``bigan_joint``: the BiGAN with ``NoveltyTrainer(joint_step=True)``). Each rate is
+(``bigan_joint``: the BiGAN with ``NoveltyTrainer(joint_step=True)``; ``*_bf16``: that
+row's training under ``compute_dtype=torch.bfloat16``, scoring in float32). Each rate is
 the median of interleaved rounds; ratios are to RND measured in the same run.
 Prints a markdown table.
 """
@@ -23,10 +24,15 @@ import torch
 
 from torchrl_adventurer.novelty import NoveltyTrainer, make_estimator
 
-NAMES = ["bigan", "bigan_joint", "bigan_lg", "bigan_ld", "rnd", "vae", "gaex"]
+NAMES = ["bigan", "bigan_joint", "bigan_bf16", "bigan_joint_bf16", "bigan_lg", "bigan_ld", "rnd", "rnd_bf16", "vae", "gaex"]
 SHAPES = {"image": (1, 84, 84), "vector": (31,)}
 #: rows that train a registered estimator with other NoveltyTrainer settings: (estimator, trainer keywords)
-VARIANTS = {"bigan_joint": ("bigan", {"joint_step": True})}
+VARIANTS = {
+    "bigan_joint": ("bigan", {"joint_step": True}),
+    "bigan_bf16": ("bigan", {"compute_dtype": torch.bfloat16}),
+    "bigan_joint_bf16": ("bigan", {"joint_step": True, "compute_dtype": torch.bfloat16}),
+    "rnd_bf16": ("rnd", {"compute_dtype": torch.bfloat16}),
+}
 
 
 def _rate(fn, batch: int, seconds: float) -> float:

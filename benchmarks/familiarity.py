@@ -55,6 +55,8 @@ CONFIGS = {
     "bigan_l1": ("bigan", {"recon_loss": "l1"}, {"lr": {"discriminator": 2e-5, "generator": 1e-3}}),
     # today's BiGAN with simultaneous D and E/G steps from one forward pass (NoveltyTrainer's joint_step)
     "bigan_joint": ("bigan", {}, {"joint_step": True}),
+    # today's BiGAN, its training steps in bfloat16 under autocast (NoveltyTrainer's compute_dtype)
+    "bigan_bf16": ("bigan", {}, {"compute_dtype": torch.bfloat16}),
 }
 NEW_ROOM_SHARE = 0.25
 HELD_OUT = 1024

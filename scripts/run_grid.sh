@@ -13,7 +13,8 @@
 # A cell is env:method:seed:frames[:extra recipe args separated by commas], e.g.
 # multiroom:adventurer:0:1000000:layout_seed=none for the procedural layout (its runs go
 # under multiroom_procedural, in runs/grid and in the export; with minigrid_obs=symbolic too, under
-# multiroom_procedural_symbolic; with collector=async, under <env>[...]_async). Logs: runs/grid/lane_A.log,
+# multiroom_procedural_symbolic; with collector=async, under <env>[...]_async; with compute_dtype=bfloat16,
+# under <env>[...]_bf16). Logs: runs/grid/lane_A.log,
 # lane_B.log. Stop a lane after its current cell: touch runs/grid/stop_A (or stop_B). The lanes run at nice 19: they take the CPU
 # that nothing else wants, so the test suite (and Ray's workers, which Ray starts at nice 15) run at full speed
 # beside them. To resume a grid in the tree it started from (after a reboot killed the lanes, say), name that tree:
@@ -51,6 +52,7 @@ lane() {
             case "$extra" in *layout_seed=none*) folder="${env}_procedural" ;; esac
             case "$extra" in *minigrid_obs=symbolic*) folder="${folder:-$env}_symbolic" ;; esac
             case "$extra" in *collector=async*) folder="${folder:-$env}_async" ;; esac
+            case "$extra" in *compute_dtype=bfloat16*) folder="${folder:-$env}_bf16" ;; esac
             if [ -n "$folder" ]; then tag=(--tag "$folder"); fi
         fi
         echo "$(date +%H:%M:%S) start $cell" >> "runs/grid/lane_$name.log"

@@ -42,6 +42,16 @@ def test_joint_steps_find_mirrored_and_other_game_novel_too(atari_frames):
     assert auroc(familiar, est.score(atari_frames["other"])) >= 0.9
 
 
+def test_bfloat16_steps_find_mirrored_and_other_game_novel_too(atari_frames):
+    """NoveltyTrainer(compute_dtype=bfloat16), the training steps under autocast:
+    the same property as float32's, at the same budget (scored in float32)."""
+    est = _fit(atari_frames["train"], compute_dtype=torch.bfloat16)
+    heldout = atari_frames["heldout"]
+    familiar = est.score(heldout)
+    assert auroc(familiar, est.score(heldout.flip(-1))) >= 0.9
+    assert auroc(familiar, est.score(atari_frames["other"])) >= 0.9
+
+
 def test_discriminator_feature_term_alone_separates_frames(atari_frames, montezuma_bigan):
     """Eq. 4's (1 - alpha) L_D term on its own (bigan_ld, the fitted weights): it must
     separate as well as the full score, or the frame tests above pass without it.
