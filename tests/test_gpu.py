@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 from test_recipe import SMALL_NETS, TINY
+from test_wiring import bfloat16_run_keeps_float32_results
 
 from torchrl_adventurer.checkpoint import load_checkpoint
 from torchrl_adventurer.config import parse_overrides
@@ -50,6 +51,12 @@ def test_every_learner_part_and_the_batch_live_on_the_gpu(tmp_path):
         assert not off, f"not on the GPU: {off}"
     finally:
         trainer.shutdown()
+
+
+def test_bfloat16_compute_on_the_gpu_keeps_float32_results(tmp_path):
+    """compute_dtype=bfloat16 with device=cuda: CUDA's autocast in the trunk and
+    the estimator's steps (``test_wiring``'s check, on the GPU)."""
+    bfloat16_run_keeps_float32_results(tmp_path, "cuda")
 
 
 def test_a_gpu_run_checkpoints_evaluates_and_resumes(tmp_path):

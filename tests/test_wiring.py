@@ -7,8 +7,10 @@ import torch
 from test_recipe import SMALL_NETS, TINY
 from test_resume import _catch
 
+from torchrl_adventurer.config import parse_overrides
 from torchrl_adventurer.models import ImageTrunk
 from torchrl_adventurer.novelty import BiGANNovelty, GAEXNovelty, RNDNovelty, VAENovelty
+from torchrl_adventurer.trainers import AdventurerTrainer
 from torchrl_adventurer.trainers import adventurer as trainer_module
 
 
@@ -86,6 +88,33 @@ def test_compute_dtype_reaches_the_trunk_and_the_estimators_trainer(tmp_path, mo
     ((actor, _, _),) = built
     (trunk,) = [m for m in actor.modules() if isinstance(m, ImageTrunk)]
     assert trunk.compute_dtype is torch.bfloat16
+
+
+def bfloat16_run_keeps_float32_results(tmp_path, device: str) -> None:
+    """compute_dtype=bfloat16: the collected log-probabilities and logits, the
+    critic's values and the estimator's scores are float32, one update gives
+    finite logs, and the weights stay float32."""
+    cfg = parse_overrides(
+        [*TINY, SMALL_NETS, "env=multiroom", "novelty=bigan", f"device={device}", "compute_dtype=bfloat16"]
+        + ["eval_every=0", "total_frames=128", f"output_dir={tmp_path}"]
+    )
+    trainer = AdventurerTrainer(cfg)
+    try:
+        batch = next(iter(trainer.collector))
+        assert batch["action_log_prob"].dtype == batch["logits"].dtype == torch.float32
+        logs = trainer.learn(batch)
+        assert all(torch.isfinite(torch.tensor(v)) for v in logs.values()), logs
+        with torch.no_grad():
+            assert trainer.critic(batch.clone())["state_value"].dtype == torch.float32
+            assert trainer.novelty.estimator.score(batch["pixels"][:4]).dtype == torch.float32
+        assert all(p.dtype == torch.float32 for p in trainer.actor.parameters())
+        assert all(p.dtype == torch.float32 for p in trainer.novelty.estimator.parameters())
+    finally:
+        trainer.shutdown()
+
+
+def test_bfloat16_run_keeps_float32_results(tmp_path):
+    bfloat16_run_keeps_float32_results(tmp_path, "cpu")
 
 
 def test_ppo_moves_the_actor_and_critic(tmp_path, monkeypatch):
