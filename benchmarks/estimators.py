@@ -24,7 +24,18 @@ import torch
 
 from torchrl_adventurer.novelty import NoveltyTrainer, make_estimator
 
-NAMES = ["bigan", "bigan_joint", "bigan_bf16", "bigan_joint_bf16", "bigan_lg", "bigan_ld", "rnd", "rnd_bf16", "vae", "gaex"]
+NAMES = [
+    "bigan",
+    "bigan_joint",
+    "bigan_bf16",
+    "bigan_joint_bf16",
+    "bigan_lg",
+    "bigan_ld",
+    "rnd",
+    "rnd_bf16",
+    "vae",
+    "gaex",
+]
 SHAPES = {"image": (1, 84, 84), "vector": (31,)}
 #: rows that train a registered estimator with other NoveltyTrainer settings: (estimator, trainer keywords)
 VARIANTS = {
