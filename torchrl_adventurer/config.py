@@ -151,10 +151,10 @@ class PPOConfig:
     update) and the estimator's training steps compute under
     ``torch.autocast`` in bfloat16, while weights, optimiser states, heads,
     log-probabilities, values, novelty scores and every normaliser stay float32
-    (``ImageTrunk``, ``NoveltyTrainer``); about 2x on the Atari trunk's update and
-    1.4x on a BiGAN step with AVX-512 BF16 (on a CPU without it bfloat16 is
-    emulated, and slower). The robotics MLPs are float32 either way. What the
-    grids ran: float32"""
+    (``ImageTrunk``, ``NoveltyTrainer``); with AVX-512 BF16 every arm about
+    1.5x faster on Montezuma and 1.05x on MiniGrid (on a CPU without it
+    bfloat16 is emulated, and slower). The robotics MLPs are float32 either
+    way. What the grids ran: float32"""
     # ---- novelty / intrinsic reward
     novelty: str = "bigan"
     """novelty estimator by registry name, registry names joined by ``+`` for an ensemble of them

@@ -392,8 +392,9 @@ class NoveltyTrainer:
             ``torch.autocast`` (the networks' matmuls and convs in bfloat16;
             weights, gradients, Adam's state and the losses' reductions in
             float32): on a CPU with AVX-512 BF16 a BiGAN step on frames is
-            about 1.4x faster. Scoring is not affected (:meth:`NoveltyEstimator.score`
-            runs in float32). Default: None, float32.
+            1.14x faster at batch 64 and about 1.4x at 128. Scoring is not
+            affected (:meth:`NoveltyEstimator.score` runs in float32).
+            Default: None, float32.
 
     A non-finite loss or gradient is never stepped on. :meth:`update` then
     rolls the estimator and the optimisers back to where they were before the
