@@ -13,7 +13,7 @@ from torch.distributions import Categorical
 from torchrl.data import Composite, OneHot
 from torchrl.modules import ActorValueOperator, OneHotCategorical, ProbabilisticActor, TanhNormal
 
-from .novelty.base import RunningObsNorm
+from .novelty.base import RunningObsNorm, autocast_dtype
 from .novelty.networks import conv_layers, conv_shapes
 
 __all__ = ["ActorCritic", "DualValueHead", "ImageTrunk", "make_dual_critic", "make_models", "observation_norms"]
@@ -80,9 +80,7 @@ class ImageTrunk(nn.Module):
         compute_dtype: torch.dtype | None = None,
     ):
         super().__init__()
-        if compute_dtype not in (None, torch.float32, torch.bfloat16):
-            raise ValueError(f"compute_dtype must be None, torch.float32 or torch.bfloat16, got {compute_dtype}")
-        self.compute_dtype = None if compute_dtype == torch.float32 else compute_dtype
+        self.compute_dtype = autocast_dtype(compute_dtype)
         c, h, w = in_shape
         small = min(h, w) < 36
         channels = channels or ((16, 32, 32) if small else (32, 64, 64))

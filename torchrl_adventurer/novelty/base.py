@@ -356,6 +356,15 @@ class NonFiniteUpdate(FloatingPointError):
     """An estimator update met a non-finite loss or gradient (and was rolled back)."""
 
 
+def autocast_dtype(compute_dtype: torch.dtype | None) -> torch.dtype | None:
+    """The dtype to run ``torch.autocast`` in for a ``compute_dtype`` argument
+    (``ImageTrunk``, :class:`NoveltyTrainer`): ``torch.bfloat16``, or ``None``
+    for float32 (no autocast); anything else is refused."""
+    if compute_dtype not in (None, torch.float32, torch.bfloat16):
+        raise ValueError(f"compute_dtype must be None, torch.float32 or torch.bfloat16, got {compute_dtype}")
+    return None if compute_dtype == torch.float32 else compute_dtype
+
+
 class NoveltyTrainer:
     """Fits a :class:`NoveltyEstimator`: one optimiser per parameter group.
 
@@ -423,9 +432,7 @@ class NoveltyTrainer:
         if max_consecutive_failures <= 0:
             raise ValueError(f"max_consecutive_failures must be positive, got {max_consecutive_failures}")
         self.max_consecutive_failures = max_consecutive_failures
-        if compute_dtype not in (None, torch.float32, torch.bfloat16):
-            raise ValueError(f"compute_dtype must be None, torch.float32 or torch.bfloat16, got {compute_dtype}")
-        self.compute_dtype = None if compute_dtype == torch.float32 else compute_dtype
+        self.compute_dtype = autocast_dtype(compute_dtype)
         #: batches :meth:`update` skipped (non-finite loss or gradient), in all and in a row
         self.skipped_updates, self.consecutive_failures = 0, 0
         if batch_size is not None and batch_size <= 0:

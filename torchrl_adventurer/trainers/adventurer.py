@@ -98,12 +98,13 @@ class AdventurerTrainer:
         # env -> models -> novelty transform and intrinsic-reward normaliser
         spec_env = make_env(cfg.env, seed=cfg.seed, **env_kwargs)
         image_key = task.obs_key if task.image else None
+        compute_dtype = getattr(torch, cfg.compute_dtype)  # torch.float32 or torch.bfloat16
         models = make_models(
             spec_env.observation_spec,
             spec_env.action_spec,
             image_key=image_key,
             obs_norm=cfg.policy_obs_norm,
-            compute_dtype=getattr(torch, cfg.compute_dtype),
+            compute_dtype=compute_dtype,
         )
         self.actor, self.critic, loss_critic = (m.to(cfg.device) for m in models)
         self.obs_norms = observation_norms(self.actor)  # policy_obs_norm: folded in after each update
@@ -158,7 +159,7 @@ class AdventurerTrainer:
                 lr=cfg.novelty_lr,
                 max_consecutive_failures=cfg.novelty_max_failures,
                 joint_step=cfg.novelty_joint_step,
-                compute_dtype=getattr(torch, cfg.compute_dtype),
+                compute_dtype=compute_dtype,
             )
             if novelty
             else None
