@@ -487,7 +487,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument(
         "--at-frames", type=int, default=None, help="aggregate: read the runs as they stood at this many frames"
     )
-    p.add_argument("--quick", action="store_true", help="2,048 frames, small rollouts")
+    p.add_argument("--quick", action="store_true", help="2,048 frames, small rollouts, one estimator epoch a batch")
     p.add_argument(
         "--tag",
         default=None,
@@ -519,7 +519,7 @@ def main(argv: list[str] | None = None) -> dict:
     extra = list(args.extra)
     if args.quick:
         args.frames = 2048
-        extra += ["num_envs=4", "rollout_steps=64", "eval_every=0", "obs_norm_warmup=64"]
+        extra += ["num_envs=4", "rollout_steps=64", "eval_every=0", "obs_norm_warmup=64", "novelty_epochs=1"]
     if args.command == "run":
         export = Path(args.export) if args.export and not args.quick else None  # --quick runs are smoke runs: not kept
         status = {

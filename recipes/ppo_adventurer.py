@@ -26,11 +26,12 @@ import sys
 from pathlib import Path
 
 from torchrl_adventurer.config import parse_cli
-from torchrl_adventurer.trainers import AdventurerTrainer
 
 
 def main(argv: list[str] | None = None) -> Path:
     cfg = parse_cli(sys.argv[1:] if argv is None else argv)  # --help prints every key; a bad key exits with status 2
+    from torchrl_adventurer.trainers import AdventurerTrainer  # torch and TorchRL: after the keys are checked (0.1 s)
+
     trainer = AdventurerTrainer(cfg)  # env, models, estimator, normaliser, loss, GAE, optimisers, collector, logger
     return trainer.train()  # collect -> learn (Algorithm 1) -> log, checkpoint; the run's pictures at the end
 

@@ -66,25 +66,20 @@ def test_discriminator_feature_term_alone_separates_frames(atari_frames, montezu
     assert auroc(familiar, ld.score(atari_frames["other"])) >= 0.95
 
 
-def test_other_game_stops_being_novel_once_trained_on(atari_frames):
-    other = atari_frames["other"]
-    mixed = torch.cat([atari_frames["train"][:500], other[:500]])
-    est = _fit(mixed)
-    assert auroc(est.score(atari_frames["heldout"]), est.score(other[500:])) <= 0.75
-    # and it still tells Montezuma from its mirror image
-    assert auroc(est.score(atari_frames["heldout"]), est.score(atari_frames["heldout"].flip(-1))) >= 0.9
-
-
-def test_gravitar_becomes_less_novel_once_trained_on(atari_frames, gravitar_frames):
+def test_another_game_becomes_less_novel_once_trained_on(atari_frames, gravitar_frames):
     # Gravitar is the hard case: sparse moving sprites on black and two screens
     # (see the fixture) leave more pixels to reconstruct than Montezuma's rooms.
     # AUROC 0.98 before the slower discriminator and the EMA scoring copy,
     # 0.78 with them, 0.64 with the squared term in the cycle-consistency loss;
-    # issue 12's target is 0.75.
+    # issue 12's target is 0.75. Measured over init seeds 0-2: 0.63, 0.66, 0.70
+    # at 500 steps (0.69, 0.72, 0.82 at 350), and 1.0 against the mirror in each.
     half = gravitar_frames.shape[0] // 2
     est = _fit(torch.cat([atari_frames["train"][:half], gravitar_frames[:half]]), steps=500)
-    a = auroc(est.score(atari_frames["heldout"]), est.score(gravitar_frames[half:]))
+    heldout = atari_frames["heldout"]
+    a = auroc(est.score(heldout), est.score(gravitar_frames[half:]))
     assert a <= 0.75, a
+    # and, trained on two games, it still tells Montezuma from its mirror image
+    assert auroc(est.score(heldout), est.score(heldout.flip(-1))) >= 0.9
 
 
 def test_an_update_makes_the_states_it_trained_on_more_familiar(atari_frames):
