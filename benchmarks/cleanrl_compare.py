@@ -19,6 +19,15 @@ with those recipe keys (rows ``ours_<arm>_<LABEL>``), e.g.
 ``--variant bf16=compute_dtype=bfloat16``. Every run does ``--iterations``
 batches of 2,048 steps, one after another, nothing else on the machine.
 
+A window is read only if the machine's speed held through it: every
+configuration runs once per round, ``--rounds`` rounds (default 2), the order
+the same in each, so that a change in the machine's speed shows up as a gap
+between a configuration's rounds. Each row gives its rounds' rates, their
+median (``sps``) and their spread ((max - min) / min); the ratios use the
+medians, and ``settings.readable`` is false (with the rows named in
+``settings.unsteady``) when any row's spread passes ``--max-spread``
+(default 0.10).
+
 SPS: our ``time/sps`` (collection and updates, the normaliser warm-up
 excluded); CleanRL's rate over its iterations after the first (its printed
 ``SPS`` counts from before its 50 x 128-step normaliser warm-up, so it is
@@ -33,6 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -113,6 +123,37 @@ def parse_variant(text: str) -> tuple[str, tuple[str, ...]]:
     return label, pairs
 
 
+def summarise_rounds(runs: list[dict], max_spread: float) -> dict:
+    """One configuration's rounds -> its row: the last round's fields, ``rounds`` (each
+    round's SPS), ``sps`` (their median), ``spread`` ((max - min) / min) and ``steady``
+    (``spread <= max_spread``)."""
+    rates = [r["sps"] for r in runs]
+    spread = (max(rates) - min(rates)) / min(rates)
+    return {
+        **runs[-1],
+        "sps": statistics.median(rates),
+        "rounds": rates,
+        "spread": spread,
+        "steady": spread <= max_spread,
+    }
+
+
+def ratios(res: dict, suffixes: tuple[str, ...]) -> dict:
+    """Our arms against CleanRL's and against each other, for the base rows (suffix "") and each variant's."""
+    out = {}
+    for suffix in suffixes:
+        ppo, rnd, adv = (res[f"ours_{arm}{suffix}"]["sps"] for arm in ("ppo", "ppo_rnd", "ppo_adventurer"))
+        out.update(
+            {
+                f"ours_ppo{suffix} / cleanrl_ppo": ppo / res["cleanrl_ppo"]["sps"],
+                f"ours_ppo_rnd{suffix} / cleanrl_ppo_rnd": rnd / res["cleanrl_ppo_rnd"]["sps"],
+                f"ours_ppo_adventurer{suffix} / cleanrl_ppo_rnd": adv / res["cleanrl_ppo_rnd"]["sps"],
+                f"ours_ppo_adventurer{suffix} / ours_ppo_rnd{suffix}": adv / rnd,
+            }
+        )
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument(
@@ -122,6 +163,13 @@ def main(argv: list[str] | None = None) -> dict:
         "--cleanrl-python", required=True, help="python of a venv with envpool, gym and CleanRL's requirements"
     )
     p.add_argument("--iterations", type=int, default=30)
+    p.add_argument("--rounds", type=int, default=2, help="every configuration once per round, in the same order")
+    p.add_argument(
+        "--max-spread",
+        type=float,
+        default=0.10,
+        help="a row whose rounds differ by more than this fraction makes the window unreadable",
+    )
     p.add_argument(
         "--cleanrl-commits",
         default="",
@@ -137,36 +185,49 @@ def main(argv: list[str] | None = None) -> dict:
     )
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
+    if args.rounds < 1 or args.iterations < 3:
+        p.error(f"--rounds must be at least 1 and --iterations at least 3, got {args.rounds} and {args.iterations}")
     d = Path(args.cleanrl_dir)
+    python, n = args.cleanrl_python, args.iterations
+    configs = {
+        "cleanrl_ppo": lambda: cleanrl_sps(python, d / "ppo_atari_envpool.py", n),
+        "ours_ppo": lambda: ours_sps("none", n),
+        "cleanrl_ppo_rnd": lambda: cleanrl_sps(python, d / "ppo_rnd_envpool.py", n),
+        "ours_ppo_rnd": lambda: ours_sps("rnd", n),
+        "ours_ppo_adventurer": lambda: ours_sps("bigan", n),
+    }
+    for label, keys in args.variant:
+        for arm, novelty in (("ppo", "none"), ("ppo_rnd", "rnd"), ("ppo_adventurer", "bigan")):
+            configs[f"ours_{arm}_{label}"] = lambda novelty=novelty, keys=keys: ours_sps(novelty, n, keys)
+    runs = {name: [] for name in configs}
+    for r in range(args.rounds):
+        for name, run in configs.items():
+            runs[name].append(run())
+            print(f"round {r + 1}/{args.rounds} {name}: {runs[name][-1]['sps']:.1f} SPS", file=sys.stderr, flush=True)
+    res = {name: summarise_rounds(rows, args.max_spread) for name, rows in runs.items()}
+    unsteady = [name for name, row in res.items() if not row["steady"]]
     res = {
         "settings": {
             "env": "MontezumaRevenge-v5",
             "num_envs": 16,
             "num_steps": 128,
-            "iterations": args.iterations,
+            "iterations": n,
+            "rounds": args.rounds,
+            "max_spread": args.max_spread,
+            "readable": args.rounds > 1 and not unsteady,
+            "unsteady": unsteady,
             "cleanrl_commits": args.cleanrl_commits,
         },
-        "cleanrl_ppo": cleanrl_sps(args.cleanrl_python, d / "ppo_atari_envpool.py", args.iterations),
-        "ours_ppo": ours_sps("none", args.iterations),
-        "cleanrl_ppo_rnd": cleanrl_sps(args.cleanrl_python, d / "ppo_rnd_envpool.py", args.iterations),
-        "ours_ppo_rnd": ours_sps("rnd", args.iterations),
-        "ours_ppo_adventurer": ours_sps("bigan", args.iterations),
+        **res,
+        "ratios": ratios(res, ("", *(f"_{label}" for label, _ in args.variant))),
     }
-    for label, keys in args.variant:
-        for arm, novelty in (("ppo", "none"), ("ppo_rnd", "rnd"), ("ppo_adventurer", "bigan")):
-            res[f"ours_{arm}_{label}"] = ours_sps(novelty, args.iterations, keys)
-    res["ratios"] = {}
-    for suffix in ("", *(f"_{label}" for label, _ in args.variant)):
-        ppo, rnd, adv = (res[f"ours_{arm}{suffix}"]["sps"] for arm in ("ppo", "ppo_rnd", "ppo_adventurer"))
-        res["ratios"].update(
-            {
-                f"ours_ppo{suffix} / cleanrl_ppo": ppo / res["cleanrl_ppo"]["sps"],
-                f"ours_ppo_rnd{suffix} / cleanrl_ppo_rnd": rnd / res["cleanrl_ppo_rnd"]["sps"],
-                f"ours_ppo_adventurer{suffix} / cleanrl_ppo_rnd": adv / res["cleanrl_ppo_rnd"]["sps"],
-                f"ours_ppo_adventurer{suffix} / ours_ppo_rnd{suffix}": adv / rnd,
-            }
-        )
     print(json.dumps(res, indent=2))
+    if unsteady:
+        print(
+            f"warning: the machine's speed moved within the window ({', '.join(unsteady)} differ by more than "
+            f"{args.max_spread:.0%} between rounds): do not read its ratios",
+            file=sys.stderr,
+        )
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
     return res

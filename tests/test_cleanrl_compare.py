@@ -1,0 +1,96 @@
+"""benchmarks/cleanrl_compare.py's bookkeeping: the rounds are interleaved, each row is
+its rounds' median, and a window whose rows moved between rounds is marked unreadable.
+(The runs themselves need a CleanRL checkout and its own venv: the benchmark, not the suite.)"""
+
+import argparse
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _compare():
+    spec = importlib.util.spec_from_file_location("cleanrl_compare", ROOT / "benchmarks" / "cleanrl_compare.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _scripted(mod, monkeypatch, rates):
+    """Replace both runners: each call logs its configuration and returns its next scripted rate."""
+    calls = []
+
+    def cleanrl(python, script, iterations):
+        name = {"ppo_atari_envpool.py": "cleanrl_ppo", "ppo_rnd_envpool.py": "cleanrl_ppo_rnd"}[script.name]
+        calls.append(name)
+        return {"sps": rates[name].pop(0), "printed_sps_last": 0, "iterations": iterations}
+
+    def ours(novelty, iterations, keys=()):
+        arm = {"none": "ppo", "rnd": "ppo_rnd", "bigan": "ppo_adventurer"}[novelty]
+        name = f"ours_{arm}" + ("_bf16" if keys else "")
+        calls.append(name)
+        return {"sps": rates[name].pop(0), "iterations": iterations}
+
+    monkeypatch.setattr(mod, "cleanrl_sps", cleanrl)
+    monkeypatch.setattr(mod, "ours_sps", ours)
+    return calls
+
+
+ARGS = ["--cleanrl-dir", "/nowhere", "--cleanrl-python", "python", "--iterations", "4"]
+
+
+def test_rounds_are_interleaved_and_rows_are_their_medians(monkeypatch, tmp_path):
+    mod = _compare()
+    rates = {
+        "cleanrl_ppo": [240.0, 250.0],
+        "ours_ppo": [300.0, 310.0],
+        "cleanrl_ppo_rnd": [100.0, 104.0],
+        "ours_ppo_rnd": [200.0, 206.0],
+        "ours_ppo_adventurer": [180.0, 190.0],
+    }
+    calls = _scripted(mod, monkeypatch, rates)
+    res = mod.main([*ARGS, "--json", str(tmp_path / "w.json")])
+    order = ["cleanrl_ppo", "ours_ppo", "cleanrl_ppo_rnd", "ours_ppo_rnd", "ours_ppo_adventurer"]
+    assert calls == order + order  # every configuration once per round, in the same order
+    assert res["cleanrl_ppo"]["rounds"] == [240.0, 250.0] and res["cleanrl_ppo"]["sps"] == 245.0
+    assert res["ours_ppo_adventurer"]["spread"] == pytest.approx(10 / 180)
+    assert res["settings"]["readable"] and res["settings"]["unsteady"] == []
+    assert res["ratios"]["ours_ppo / cleanrl_ppo"] == pytest.approx(305 / 245)
+    assert res["ratios"]["ours_ppo_adventurer / cleanrl_ppo_rnd"] == pytest.approx(185 / 102)
+    assert res["ratios"]["ours_ppo_adventurer / ours_ppo_rnd"] == pytest.approx(185 / 203)
+    assert json.loads((tmp_path / "w.json").read_text()) == res
+
+
+def test_a_window_whose_speed_moved_is_not_readable(monkeypatch, capsys):
+    mod = _compare()
+    rates = {
+        "cleanrl_ppo": [240.0, 241.0],
+        "ours_ppo": [230.0, 232.0],
+        "cleanrl_ppo_rnd": [145.0, 52.0],  # the machine slowed down in round 2
+        "ours_ppo_rnd": [190.0, 195.0],
+        "ours_ppo_adventurer": [166.0, 168.0],
+        "ours_ppo_bf16": [300.0, 301.0],
+        "ours_ppo_rnd_bf16": [260.0, 200.0],
+        "ours_ppo_adventurer_bf16": [250.0, 251.0],
+    }
+    _scripted(mod, monkeypatch, rates)
+    res = mod.main([*ARGS, "--variant", "bf16=compute_dtype=bfloat16"])
+    assert not res["settings"]["readable"]
+    assert res["settings"]["unsteady"] == ["cleanrl_ppo_rnd", "ours_ppo_rnd_bf16"]
+    assert "do not read its ratios" in capsys.readouterr().err
+    assert "ours_ppo_adventurer_bf16 / ours_ppo_rnd_bf16" in res["ratios"]
+
+
+def test_one_round_cannot_be_read_and_bad_arguments_are_named(monkeypatch, capsys):
+    mod = _compare()
+    rates = {k: [100.0] for k in ("cleanrl_ppo", "ours_ppo", "cleanrl_ppo_rnd", "ours_ppo_rnd", "ours_ppo_adventurer")}
+    _scripted(mod, monkeypatch, rates)
+    assert not mod.main([*ARGS, "--rounds", "1"])["settings"]["readable"]  # nothing to tell a change of speed by
+    with pytest.raises(SystemExit):
+        mod.main([*ARGS, "--rounds", "0"])
+    assert "--rounds must be at least 1" in capsys.readouterr().err
+    with pytest.raises(argparse.ArgumentTypeError, match="write LABEL=KEY=VALUE"):
+        mod.parse_variant("bf16")
