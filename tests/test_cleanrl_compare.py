@@ -3,20 +3,17 @@ its rounds' median, and a window whose rows moved between rounds is marked unrea
 (The runs themselves need a CleanRL checkout and its own venv: the benchmark, not the suite.)"""
 
 import argparse
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from conftest import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _compare():
-    spec = importlib.util.spec_from_file_location("cleanrl_compare", ROOT / "benchmarks" / "cleanrl_compare.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/cleanrl_compare.py")
 
 
 def _scripted(mod, monkeypatch, rates):

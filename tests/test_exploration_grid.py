@@ -1,12 +1,12 @@
 """The exploration grid end to end on MiniGrid: every arm runs (``run --quick``),
 ``aggregate`` reads the task's exploration metrics and draws the curves."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,10 +31,7 @@ AVERAGED = ("train/success_rate", "train/episode_return")  # over a run's last 1
 
 
 def _exploration():
-    spec = importlib.util.spec_from_file_location("exploration", ROOT / "benchmarks" / "exploration.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/exploration.py")
 
 
 def _rows(run: Path, metric: str) -> list[tuple[float, float]]:

@@ -1,22 +1,19 @@
 """``benchmarks/layout_novelty.py``: the views of a new layout grouped by room, and the
 start-room contrast computed from them."""
 
-import importlib.util
 from pathlib import Path
 
 import minigrid  # noqa: F401  (a test extra, pyproject.toml: required, not skipped)
 import numpy as np
 import pytest
 import torch
+from conftest import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("layout_novelty", ROOT / "benchmarks" / "layout_novelty.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/layout_novelty.py")
 
 
 class _ByOrder:

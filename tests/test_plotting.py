@@ -1,12 +1,12 @@
 """Reading run folders: curves up to a budget, labels, and the exploration aggregate."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import load_script
 
 from torchrl_adventurer.checkpoint import save_checkpoint
 from torchrl_adventurer.plotting import _label, plot_runs, read_scalar
@@ -32,10 +32,7 @@ def _fake_run(path: Path, frames: list[int], cells: list[float], **config) -> Pa
 
 
 def _exploration():
-    spec = importlib.util.spec_from_file_location("exploration", ROOT / "benchmarks" / "exploration.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/exploration.py")
 
 
 @pytest.fixture

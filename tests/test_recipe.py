@@ -2,13 +2,13 @@
 
 import copy
 import functools
-import importlib.util
 import json
 import math
 from pathlib import Path
 
 import pytest
 import torch
+from conftest import load_script
 from torchrl.envs.utils import RandomPolicy
 
 from torchrl_adventurer.checkpoint import load_checkpoint
@@ -125,9 +125,7 @@ def test_plot_curves_script_draws_the_exploration_curves_of_several_runs(tmp_pat
 
     a = _run(tmp_path / "a", "env=fetch_pick_and_place", "total_frames=128", "seed=0")
     b = _run(tmp_path / "b", "env=fetch_pick_and_place", "total_frames=128", "seed=1")
-    spec = importlib.util.spec_from_file_location("plot_curves", ROOT / "recipes" / "plot_curves.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("recipes/plot_curves.py")
     figures, savefig = [], matplotlib.figure.Figure.savefig
     monkeypatch.setattr(
         matplotlib.figure.Figure, "savefig", lambda self, *x, **k: figures.append(self) or savefig(self, *x, **k)
