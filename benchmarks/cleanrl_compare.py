@@ -19,22 +19,16 @@ with those recipe keys (rows ``ours_<arm>_<LABEL>``), e.g.
 ``--variant bf16=compute_dtype=bfloat16``. Every run does ``--iterations``
 batches of 2,048 steps, one after another, nothing else on the machine.
 
-A window is read only if the machine's speed held through it: every
-configuration runs once per round, ``--rounds`` rounds (default 2), the order
-the same in each, so that a change in the machine's speed shows up as a gap
-between a configuration's rounds. Each row gives its rounds' rates, their
-median (``sps``) and their spread ((max - min) / min); the ratios use the
-medians, and ``settings.readable`` is false (with the rows named in
-``settings.unsteady``) when any row's spread passes ``--max-spread``
-(default 0.10).
-
-SPS: our ``time/sps`` (collection and updates, the normaliser warm-up
-excluded); CleanRL's rate over its iterations after the first (its printed
-``SPS`` counts from before its 50 x 128-step normaliser warm-up, so it is
-recovered from two prints: steps / seconds between the 2nd and the last).
-The estimator schedules match: CleanRL's RND takes its predictor loss in each
-of 4 epochs x 4 minibatches (16 steps a batch, on 25 % of each minibatch), our
-``NoveltyTrainer.update`` 16 steps on 25 % of the batch per epoch.
+A window is read only if its ratios held through it: every configuration
+runs once per round, ``--rounds`` rounds (default 2), the order the same in
+each. Each row gives its rounds' rates, their median (``sps``) and their
+spread ((max - min) / min); each ratio is computed in every round
+(``ratio_rounds``) and reported as their median (``ratios``). The machine (a
+VM) changes speed over tens of minutes: a slowdown that hits every row of a
+round alike moves the rows (listed in ``settings.speed_moved``) but not the
+ratios, one that hits some rows and not others moves the ratios.
+``settings.readable`` is false (the ratios named in ``settings.unsteady``)
+when any ratio's rounds differ by more than ``--max-spread`` (default 0.10).
 """
 
 from __future__ import annotations
@@ -123,35 +117,50 @@ def parse_variant(text: str) -> tuple[str, tuple[str, ...]]:
     return label, pairs
 
 
-def summarise_rounds(runs: list[dict], max_spread: float) -> dict:
+def _spread(values: list[float]) -> float:
+    return (max(values) - min(values)) / min(values)
+
+
+def summarise_rounds(runs: list[dict]) -> dict:
     """One configuration's rounds -> its row: the last round's fields, ``rounds`` (each
-    round's SPS), ``sps`` (their median), ``spread`` ((max - min) / min) and ``steady``
-    (``spread <= max_spread``)."""
+    round's SPS), ``sps`` (their median) and ``spread`` ((max - min) / min)."""
     rates = [r["sps"] for r in runs]
-    spread = (max(rates) - min(rates)) / min(rates)
-    return {
-        **runs[-1],
-        "sps": statistics.median(rates),
-        "rounds": rates,
-        "spread": spread,
-        "steady": spread <= max_spread,
-    }
+    return {**runs[-1], "sps": statistics.median(rates), "rounds": rates, "spread": _spread(rates)}
 
 
-def ratios(res: dict, suffixes: tuple[str, ...]) -> dict:
-    """Our arms against CleanRL's and against each other, for the base rows (suffix "") and each variant's."""
+def ratios(sps: dict[str, float], suffixes: tuple[str, ...]) -> dict[str, float]:
+    """Our arms against CleanRL's and against each other, from one rate per row (``sps[name]``),
+    for the base rows (suffix "") and each variant's."""
     out = {}
     for suffix in suffixes:
-        ppo, rnd, adv = (res[f"ours_{arm}{suffix}"]["sps"] for arm in ("ppo", "ppo_rnd", "ppo_adventurer"))
+        ppo, rnd, adv = (sps[f"ours_{arm}{suffix}"] for arm in ("ppo", "ppo_rnd", "ppo_adventurer"))
         out.update(
             {
-                f"ours_ppo{suffix} / cleanrl_ppo": ppo / res["cleanrl_ppo"]["sps"],
-                f"ours_ppo_rnd{suffix} / cleanrl_ppo_rnd": rnd / res["cleanrl_ppo_rnd"]["sps"],
-                f"ours_ppo_adventurer{suffix} / cleanrl_ppo_rnd": adv / res["cleanrl_ppo_rnd"]["sps"],
+                f"ours_ppo{suffix} / cleanrl_ppo": ppo / sps["cleanrl_ppo"],
+                f"ours_ppo_rnd{suffix} / cleanrl_ppo_rnd": rnd / sps["cleanrl_ppo_rnd"],
+                f"ours_ppo_adventurer{suffix} / cleanrl_ppo_rnd": adv / sps["cleanrl_ppo_rnd"],
                 f"ours_ppo_adventurer{suffix} / ours_ppo_rnd{suffix}": adv / rnd,
             }
         )
     return out
+
+
+def read_window(rows: dict[str, dict], suffixes: tuple[str, ...], max_spread: float) -> dict:
+    """The rows' rounds -> each ratio per round (``ratio_rounds``), their medians
+    (``ratios``) and whether the window can be read: every ratio's rounds within
+    ``max_spread`` of each other (``unsteady``: those that are not), with more than one
+    round; ``speed_moved``: the rows whose own rates moved by more than ``max_spread``."""
+    n = len(next(iter(rows.values()))["rounds"])
+    per_round = [ratios({name: row["rounds"][k] for name, row in rows.items()}, suffixes) for k in range(n)]
+    ratio_rounds = {name: [r[name] for r in per_round] for name in per_round[0]}
+    unsteady = [name for name, vals in ratio_rounds.items() if _spread(vals) > max_spread]
+    return {
+        "readable": n > 1 and not unsteady,
+        "unsteady": unsteady,
+        "speed_moved": [name for name, row in rows.items() if row["spread"] > max_spread],
+        "ratio_rounds": ratio_rounds,
+        "ratios": {name: statistics.median(vals) for name, vals in ratio_rounds.items()},
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -168,7 +177,7 @@ def main(argv: list[str] | None = None) -> dict:
         "--max-spread",
         type=float,
         default=0.10,
-        help="a row whose rounds differ by more than this fraction makes the window unreadable",
+        help="a ratio whose rounds differ by more than this fraction makes the window unreadable",
     )
     p.add_argument(
         "--cleanrl-commits",
@@ -204,8 +213,8 @@ def main(argv: list[str] | None = None) -> dict:
         for name, run in configs.items():
             runs[name].append(run())
             print(f"round {r + 1}/{args.rounds} {name}: {runs[name][-1]['sps']:.1f} SPS", file=sys.stderr, flush=True)
-    res = {name: summarise_rounds(rows, args.max_spread) for name, rows in runs.items()}
-    unsteady = [name for name, row in res.items() if not row["steady"]]
+    rows = {name: summarise_rounds(r) for name, r in runs.items()}
+    window = read_window(rows, ("", *(f"_{label}" for label, _ in args.variant)), args.max_spread)
     res = {
         "settings": {
             "env": "MontezumaRevenge-v5",
@@ -214,18 +223,20 @@ def main(argv: list[str] | None = None) -> dict:
             "iterations": n,
             "rounds": args.rounds,
             "max_spread": args.max_spread,
-            "readable": args.rounds > 1 and not unsteady,
-            "unsteady": unsteady,
+            "readable": window["readable"],
+            "unsteady": window["unsteady"],
+            "speed_moved": window["speed_moved"],
             "cleanrl_commits": args.cleanrl_commits,
         },
-        **res,
-        "ratios": ratios(res, ("", *(f"_{label}" for label, _ in args.variant))),
+        **rows,
+        "ratio_rounds": window["ratio_rounds"],
+        "ratios": window["ratios"],
     }
     print(json.dumps(res, indent=2))
-    if unsteady:
+    if window["unsteady"]:
         print(
-            f"warning: the machine's speed moved within the window ({', '.join(unsteady)} differ by more than "
-            f"{args.max_spread:.0%} between rounds): do not read its ratios",
+            f"warning: ratios moved between rounds ({', '.join(window['unsteady'])} by more than "
+            f"{args.max_spread:.0%}): do not read them",
             file=sys.stderr,
         )
     if args.json:

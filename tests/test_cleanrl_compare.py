@@ -1,5 +1,6 @@
 """benchmarks/cleanrl_compare.py's bookkeeping: the rounds are interleaved, each row is
-its rounds' median, and a window whose rows moved between rounds is marked unreadable.
+its rounds' median, each ratio the median of its rounds' ratios, and a window whose
+ratios moved between rounds is marked unreadable (one that slowed down evenly is not).
 (The runs themselves need a CleanRL checkout and its own venv: the benchmark, not the suite.)"""
 
 import argparse
@@ -54,10 +55,11 @@ def test_rounds_are_interleaved_and_rows_are_their_medians(monkeypatch, tmp_path
     assert calls == order + order  # every configuration once per round, in the same order
     assert res["cleanrl_ppo"]["rounds"] == [240.0, 250.0] and res["cleanrl_ppo"]["sps"] == 245.0
     assert res["ours_ppo_adventurer"]["spread"] == pytest.approx(10 / 180)
-    assert res["settings"]["readable"] and res["settings"]["unsteady"] == []
-    assert res["ratios"]["ours_ppo / cleanrl_ppo"] == pytest.approx(305 / 245)
-    assert res["ratios"]["ours_ppo_adventurer / cleanrl_ppo_rnd"] == pytest.approx(185 / 102)
-    assert res["ratios"]["ours_ppo_adventurer / ours_ppo_rnd"] == pytest.approx(185 / 203)
+    assert res["settings"]["readable"] and res["settings"]["unsteady"] == res["settings"]["speed_moved"] == []
+    assert res["ratio_rounds"]["ours_ppo / cleanrl_ppo"] == [300 / 240, 310 / 250]
+    assert res["ratios"]["ours_ppo / cleanrl_ppo"] == pytest.approx((300 / 240 + 310 / 250) / 2)
+    assert res["ratios"]["ours_ppo_adventurer / cleanrl_ppo_rnd"] == pytest.approx((180 / 100 + 190 / 104) / 2)
+    assert res["ratios"]["ours_ppo_adventurer / ours_ppo_rnd"] == pytest.approx((180 / 200 + 190 / 206) / 2)
     assert json.loads((tmp_path / "w.json").read_text()) == res
 
 
@@ -76,9 +78,27 @@ def test_a_window_whose_speed_moved_is_not_readable(monkeypatch, capsys):
     _scripted(mod, monkeypatch, rates)
     res = mod.main([*ARGS, "--variant", "bf16=compute_dtype=bfloat16"])
     assert not res["settings"]["readable"]
-    assert res["settings"]["unsteady"] == ["cleanrl_ppo_rnd", "ours_ppo_rnd_bf16"]
-    assert "do not read its ratios" in capsys.readouterr().err
-    assert "ours_ppo_adventurer_bf16 / ours_ppo_rnd_bf16" in res["ratios"]
+    assert res["settings"]["speed_moved"] == ["cleanrl_ppo_rnd", "ours_ppo_rnd_bf16"]
+    assert res["settings"]["unsteady"] == [  # every ratio with a row that moved alone; not the others
+        "ours_ppo_rnd / cleanrl_ppo_rnd",
+        "ours_ppo_adventurer / cleanrl_ppo_rnd",
+        "ours_ppo_rnd_bf16 / cleanrl_ppo_rnd",
+        "ours_ppo_adventurer_bf16 / cleanrl_ppo_rnd",
+        "ours_ppo_adventurer_bf16 / ours_ppo_rnd_bf16",
+    ]
+    assert "do not read them" in capsys.readouterr().err
+
+
+def test_a_window_that_slowed_down_evenly_keeps_its_ratios(monkeypatch, capsys):
+    mod = _compare()
+    first = {"cleanrl_ppo": 250.0, "ours_ppo": 240.0, "cleanrl_ppo_rnd": 128.0, "ours_ppo_rnd": 200.0}
+    first["ours_ppo_adventurer"] = 130.0
+    _scripted(mod, monkeypatch, {k: [v, 0.76 * v] for k, v in first.items()})  # round 2 on a slower machine
+    res = mod.main(ARGS)
+    assert res["settings"]["speed_moved"] == list(first)  # every row moved by 24 % ...
+    assert res["settings"]["readable"] and res["settings"]["unsteady"] == []  # ... and no ratio did
+    assert res["ratios"]["ours_ppo_adventurer / cleanrl_ppo_rnd"] == pytest.approx(130 / 128)
+    assert "warning" not in capsys.readouterr().err
 
 
 def test_one_round_cannot_be_read_and_bad_arguments_are_named(monkeypatch, capsys):
