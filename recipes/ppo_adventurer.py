@@ -30,7 +30,8 @@ from torchrl_adventurer.config import parse_cli
 
 def main(argv: list[str] | None = None) -> Path:
     cfg = parse_cli(sys.argv[1:] if argv is None else argv)  # --help prints every key; a bad key exits with status 2
-    from torchrl_adventurer.trainers import AdventurerTrainer  # torch and TorchRL: after the keys are checked (0.1 s)
+    # torch and TorchRL load only after the keys are checked: a bad key fails in 0.05 s
+    from torchrl_adventurer.trainers import AdventurerTrainer
 
     trainer = AdventurerTrainer(cfg)  # env, models, estimator, normaliser, loss, GAE, optimisers, collector, logger
     return trainer.train()  # collect -> learn (Algorithm 1) -> log, checkpoint; the run's pictures at the end
