@@ -29,6 +29,14 @@ round alike moves the rows (listed in ``settings.speed_moved``) but not the
 ratios, one that hits some rows and not others moves the ratios.
 ``settings.readable`` is false (the ratios named in ``settings.unsteady``)
 when any ratio's rounds differ by more than ``--max-spread`` (default 0.10).
+
+SPS: our ``time/sps`` (collection and updates, the normaliser warm-up
+excluded); CleanRL's rate over its iterations after the first (its printed
+``SPS`` counts from before its 50 x 128-step normaliser warm-up, so it is
+recovered from two prints: steps / seconds between the 2nd and the last).
+The estimator schedules match: CleanRL's RND takes its predictor loss in each
+of 4 epochs x 4 minibatches (16 steps a batch, on 25 % of each minibatch), our
+``NoveltyTrainer.update`` 16 steps on 25 % of the batch per epoch.
 """
 
 from __future__ import annotations

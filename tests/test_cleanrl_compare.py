@@ -5,12 +5,9 @@ ratios moved between rounds is marked unreadable (one that slowed down evenly is
 
 import argparse
 import json
-from pathlib import Path
 
 import pytest
 from conftest import load_script
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _compare():

@@ -8,8 +8,6 @@ import numpy as np
 import pytest
 from conftest import load_script
 
-ROOT = Path(__file__).resolve().parents[1]
-
 LABELS = {  # what the curves call each arm (env / estimator / resettable, or the random policy)
     "random": "multiroom / random policy",
     "ppo": "multiroom / ppo",

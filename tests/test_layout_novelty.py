@@ -1,15 +1,11 @@
 """``benchmarks/layout_novelty.py``: the views of a new layout grouped by room, and the
 start-room contrast computed from them."""
 
-from pathlib import Path
-
 import minigrid  # noqa: F401  (a test extra, pyproject.toml: required, not skipped)
 import numpy as np
 import pytest
 import torch
 from conftest import load_script
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _bench():

@@ -11,8 +11,6 @@ from conftest import load_script
 from torchrl_adventurer.checkpoint import save_checkpoint
 from torchrl_adventurer.plotting import _label, plot_runs, read_scalar
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def _csv(run: Path, metric: str, frames, values) -> None:
     f = run / "csv" / "scalars" / f"{metric}.csv"

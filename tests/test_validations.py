@@ -11,8 +11,6 @@ from conftest import load_script
 
 from torchrl_adventurer.validation import histogram_kl, synthetic_images
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def _script(name):
     return load_script(f"recipes/{name}.py")
