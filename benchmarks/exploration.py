@@ -102,6 +102,7 @@ RUN_KEYS = frozenset(
         "output_dir",
         "logger",
         "progress",
+        "pictures",
         "checkpoint_every",
         "resume",
         "device",

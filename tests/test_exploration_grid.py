@@ -22,9 +22,10 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "ensemble": "multiroom / ppo + bigan+rnd",
     "adventurer_eq5": "multiroom / ppo + bigan (Eq. 5)",
 }
-#: the arms the end-to-end test runs (each arm's config is checked without a run below): random play, PPO,
-#: a resettable arm and an episodic one, so that every kind of curve and metric is drawn
-RUN = ("random", "ppo", "adventurer_reset_half", "adventurer_episodic")
+#: the arms the end-to-end test runs (each arm's config is checked without a run below): random play, a
+#: resettable arm and an episodic one, so that every kind of curve and metric is drawn (plain PPO's curves are
+#: the bonus arms' less the novelty panels; its aggregate is tested on written CSVs below)
+RUN = ("random", "adventurer_reset_half", "adventurer_episodic")
 AVERAGED = ("train/success_rate", "train/episode_return")  # over a run's last 10 rows; counts are read at the last row
 
 
@@ -62,6 +63,7 @@ def test_every_arm_is_a_valid_config_with_its_own_curve_label():
 def test_the_grid_runs_on_minigrid_and_aggregates(tmp_path, capsys, monkeypatch):
     mod = _exploration()
     run = ["run", "--quick", "--env", "multiroom", "--seeds", "0", "--methods", *RUN, "--root", str(tmp_path)]
+    run.append("pictures=false")  # a recipe override: each run's own pictures are the recipe tests' concern
     status = mod.main(run)
     assert status == {f"{m}/seed0": "ran" for m in RUN}
     # a finished grid is not run again
@@ -109,9 +111,9 @@ def test_the_grid_runs_on_minigrid_and_aggregates(tmp_path, capsys, monkeypatch)
         assert res[method]["train/cells_visited"]["iqm"] >= 1, method
     table = capsys.readouterr().out
     assert "train/success_rate" in table and "| adventurer_reset_half | 1 |" in table
-    cells = res["ppo"]["train/cells_visited"]
+    cells = res["adventurer_episodic"]["train/cells_visited"]
     assert (
-        f"| ppo | 1 | {res['ppo']['train/success_rate']['iqm']:.2f} [" in table
+        f"| adventurer_episodic | 1 | {res['adventurer_episodic']['train/success_rate']['iqm']:.2f} [" in table
         and f"{cells['iqm']:.2f} [{cells['ci_low']:.2f}, {cells['ci_high']:.2f}]" in table
     )
     assert json.loads(out.read_text()) == res

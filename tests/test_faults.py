@@ -27,6 +27,7 @@ ARGS = [
     "novelty_minibatches=2",
     "obs_norm_warmup=16",
     "progress=false",
+    "pictures=false",
     "eval_every=0",
     "checkpoint_every=1",
     "novelty=rnd",
@@ -91,7 +92,7 @@ def test_kill_9_then_resume_continues_without_duplicate_steps(tmp_path):
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_stop_signal_checkpoints_at_the_batch_boundary_and_exits_0(tmp_path, sig):
     total = 200 * BATCH
-    proc = _start(tmp_path, total)
+    proc = _start(tmp_path, total, "pictures=true")
     _wait_for_checkpoint(proc, tmp_path / "checkpoint.pt")
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=300)

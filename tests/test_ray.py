@@ -26,6 +26,7 @@ TINY = [
     "novelty_minibatches=2",
     "obs_norm_warmup=16",
     "progress=false",
+    "pictures=false",
     "eval_every=0",
     'novelty_kwargs={"latent_dim": 8, "hidden": 32, "channels": [8, 8, 8]}',
 ]
@@ -99,6 +100,7 @@ def test_recipe_with_collector_ray_leaves_checkpoint_metrics_and_curves(tmp_path
             "num_workers_per_collector=2",
             "total_frames=128",
             f"output_dir={tmp_path}",
+            "pictures=true",
         ]
     )
     assert load_checkpoint(out / "checkpoint.pt")["counters"]["frames"] == 128

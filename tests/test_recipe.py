@@ -32,6 +32,7 @@ TINY = [
     "num_minibatches=2",
     "ppo_epochs=1",
     "progress=false",
+    "pictures=false",  # the tests of the pictures turn them on (2-3 s of matplotlib a run)
     "novelty_minibatches=2",
     "obs_norm_warmup=16",
 ]
@@ -48,7 +49,7 @@ def _run(tmp_path, *args):
 
 @pytest.mark.parametrize("env", [n for n in ENV_NAMES if task_spec(n).family != "minigrid"] + ["multiroom"])
 def test_recipe_runs_on_every_env(env, tmp_path):
-    out = _run(tmp_path, f"env={env}", "total_frames=128")
+    out = _run(tmp_path, f"env={env}", "total_frames=128", "pictures=true")
     assert (out / "checkpoint.pt").is_file() and (out / "curves.png").is_file()
     family = task_spec(env).family
     picture = {"minigrid": "maps.png", "robotics": "coverage.png"}.get(
@@ -90,7 +91,11 @@ def test_recipe_trains_on_minigrids_symbolic_view(tmp_path):
     from the 20 x 7 x 7 planes, and the maps score the symbolic views."""
     out = _run(tmp_path, "env=multiroom", "minigrid_obs=symbolic", "episodic=product", "total_frames=128")
     ckpt = load_checkpoint(out / "checkpoint.pt")
-    assert ckpt["counters"]["frames"] == 128 and (out / "maps.png").is_file()
+    assert ckpt["counters"]["frames"] == 128 and not list(out.glob("*.png"))  # pictures=false
+    from torchrl_adventurer.plotting import redraw_run_pictures
+
+    # drawn afterwards from the checkpoint, the maps score the symbolic views the estimator was trained on
+    assert sorted(p.name for p in redraw_run_pictures(out)) == ["curves.png", "maps.png"]
     first_conv = next(v for k, v in ckpt["parts"]["actor"].items() if k.endswith("weight") and v.dim() == 4)
     assert first_conv.shape[1] == 20  # the trunk reads the 20 planes
     assert json.loads((out / "config.json").read_text())["minigrid_obs"] == "symbolic"
@@ -123,14 +128,14 @@ def test_plot_curves_script_draws_the_exploration_curves_of_several_runs(tmp_pat
 
     from torchrl_adventurer.plotting import read_scalar
 
-    a = _run(tmp_path / "a", "env=fetch_pick_and_place", "total_frames=128", "seed=0")
-    b = _run(tmp_path / "b", "env=fetch_pick_and_place", "total_frames=128", "seed=1")
+    a = _run(tmp_path / "a", "env=fetch_pick_and_place", "total_frames=128", "seed=0")  # pictures=false
+    b = _run(tmp_path / "b", "env=fetch_pick_and_place", "total_frames=128", "seed=1", "pictures=true")
     mod = load_script("recipes/plot_curves.py")
     figures, savefig = [], matplotlib.figure.Figure.savefig
     monkeypatch.setattr(
         matplotlib.figure.Figure, "savefig", lambda self, *x, **k: figures.append(self) or savefig(self, *x, **k)
     )
-    (a / "coverage.png").unlink()
+    assert not list(a.glob("*.png")) and (b / "coverage.png").is_file()
     mod.main([str(a), str(b), "--out", str(tmp_path / "curves.png"), "--pictures"])
     curves = figures[0]
     titles = [ax.get_title() for ax in curves.axes if ax.get_visible()]
@@ -151,7 +156,7 @@ def test_plot_curves_script_draws_the_exploration_curves_of_several_runs(tmp_pat
     assert line.get_ydata()[[0, -1]] == pytest.approx(mean[[0, -1]])
     assert (a / "coverage.png").is_file() and len(
         figures
-    ) == 5  # --pictures redrew each run's curves and coverage from its checkpoint
+    ) == 5  # --pictures drew each run's curves and coverage from its checkpoint
 
 
 def test_multi_collector_recipe_runs(tmp_path, monkeypatch):

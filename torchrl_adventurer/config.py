@@ -66,7 +66,16 @@ GROUPS = {
         "max_grad_norm",
         "policy_obs_norm",
     ),
-    "logging": ("output_dir", "logger", "progress", "eval_every", "eval_max_steps", "checkpoint_every", "resume"),
+    "logging": (
+        "output_dir",
+        "logger",
+        "progress",
+        "pictures",
+        "eval_every",
+        "eval_max_steps",
+        "checkpoint_every",
+        "resume",
+    ),
 }
 
 #: keys whose none means the task's setting (``TaskSpec.ppo``, from ``envs.factory.PPO_DEFAULTS``)
@@ -244,6 +253,9 @@ class PPOConfig:
     logger: Literal["csv", "tensorboard", "wandb"] = "csv"
     progress: bool = True
     """tqdm progress bar over frames"""
+    pictures: bool = True
+    """draw the run's pictures when it ends: curves.png, and maps.png or coverage.png; false (a sweep, say)
+    leaves them to ``python recipes/plot_curves.py RUN --pictures``, which draws them from the checkpoint"""
     eval_every: int = 10
     """iterations between evaluation episodes (deterministic policy); 0: never"""
     eval_max_steps: int = 1000

@@ -214,5 +214,12 @@ def redraw_run_pictures(run_dir: str | Path) -> list[Path]:
         metrics,
         estimator=estimator,
         layout_seed=cfg.layout_seed,
-        title=f"{cfg.env}, {cfg.novelty}, {frames:,} frames",
+        minigrid_obs=cfg.minigrid_obs,
+        title=run_title(cfg, frames),
     )
+
+
+def run_title(cfg, frames: int) -> str:
+    """The pictures' title of a run: its env, estimator (and episodic bonus) and frames."""
+    episodic = "" if cfg.episodic == "none" else f" x episodic ({cfg.episodic})"
+    return f"{cfg.env}, {cfg.novelty}{episodic}, {frames:,} frames"

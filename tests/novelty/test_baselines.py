@@ -53,8 +53,9 @@ def test_vector_estimators_find_off_plane_states_novel(name, bound):
     assert auroc(est.score(familiar[2000:]), est.score(novel)) >= bound
 
 
-# GAEX at 150 steps, measured over init seeds 0-2: AUROC >= 0.99998 against mirrored frames, 1.0 against Breakout
-@pytest.mark.parametrize("name, steps", [("rnd", 150), ("vae", 150), ("gaex", 150)])
+# Measured over init seeds 0-2: RND and the VAE at 50 steps, AUROC 1.0 against mirrored frames and against
+# Breakout; GAEX at 110 steps, >= 0.998 against mirrored frames (0.90-0.97 at 50), 1.0 against Breakout
+@pytest.mark.parametrize("name, steps", [("rnd", 50), ("vae", 50), ("gaex", 110)])
 def test_image_estimators_on_montezuma_frames(name, steps, atari_frames):
     est = make_estimator(name, (1, 84, 84))
     NoveltyTrainer(est).fit(

@@ -32,20 +32,12 @@ def test_montezuma_trained_bigan_finds_mirrored_and_other_game_novel(atari_frame
     assert auroc(familiar, est.score(atari_frames["other"])) >= 0.9
 
 
-def test_joint_steps_find_mirrored_and_other_game_novel_too(atari_frames):
-    """NoveltyTrainer(joint_step=True), D's and E/G's steps from one forward pass:
-    the same property as the alternating default's, at the same budget."""
-    est = _fit(atari_frames["train"], joint_step=True)
-    heldout = atari_frames["heldout"]
-    familiar = est.score(heldout)
-    assert auroc(familiar, est.score(heldout.flip(-1))) >= 0.9
-    assert auroc(familiar, est.score(atari_frames["other"])) >= 0.9
-
-
-def test_bfloat16_steps_find_mirrored_and_other_game_novel_too(atari_frames):
-    """NoveltyTrainer(compute_dtype=bfloat16), the training steps under autocast:
-    the same property as float32's, at the same budget (scored in float32)."""
-    est = _fit(atari_frames["train"], compute_dtype=torch.bfloat16)
+def test_joint_bfloat16_steps_find_mirrored_and_other_game_novel_too(atari_frames):
+    """The fast settings together, NoveltyTrainer(joint_step=True, compute_dtype=bfloat16): D's and E/G's steps
+    from one forward pass, under autocast. The same property as the alternating float32 default's, at the same
+    budget (scored in float32); AUROC 1.0 on both sets for init seeds 0-2. Each setting's step alone is held to
+    its definition in test_formulas.py (the joint step's gradients, the bfloat16 step against float32's)."""
+    est = _fit(atari_frames["train"], joint_step=True, compute_dtype=torch.bfloat16)
     heldout = atari_frames["heldout"]
     familiar = est.score(heldout)
     assert auroc(familiar, est.score(heldout.flip(-1))) >= 0.9
