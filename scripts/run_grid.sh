@@ -17,7 +17,8 @@
 # under <env>[...]_bf16). Logs: runs/grid/lane_A.log,
 # lane_B.log. Stop a lane after its current cell: touch runs/grid/stop_A (or stop_B). The lanes run at nice 19: they take the CPU
 # that nothing else wants, so the test suite (and Ray's workers, which Ray starts at nice 15) run at full speed
-# beside them. To resume a grid in the tree it started from (after a reboot killed the lanes, say), name that tree:
+# beside them. RUN_GRID_ROOT (default runs/grid) and RUN_GRID_EXPORT (default results/exploration/runs) move the
+# runs, logs and stop files, and the exported cells. To resume a grid in the tree it started from (after a reboot killed the lanes, say), name that tree:
 # RUN_GRID_TREE=/tmp/grid_tree.XXXX bash scripts/run_grid.sh "..." "..." (it is then kept at the end).
 set -euo pipefail
 # Linux puts each session's processes in one scheduling group (autogroup) and shares the CPU fairly between the
@@ -26,7 +27,8 @@ set -euo pipefail
 if [ "${RUN_GRID_OWN_SESSION:-}" != 1 ]; then
     RUN_GRID_OWN_SESSION=1 exec setsid -w bash "$0" "$@"
 fi
-if [ -w /proc/self/autogroup ]; then echo 19 > /proc/self/autogroup || true; fi
+nice_level=${RUN_GRID_NICE:-19}  # 0 for a grid that should not yield (the test of this script)
+if [ -w /proc/self/autogroup ]; then echo "$nice_level" > /proc/self/autogroup || true; fi
 cd "$(dirname "$0")/.."
 repo=$(pwd)
 if [ -n "${RUN_GRID_TREE:-}" ]; then
@@ -39,12 +41,24 @@ else
     git worktree add -f "$tree" HEAD --detach > /dev/null
 fi
 ln -sfn "$repo/.venv" "$tree/.venv"
-mkdir -p runs/grid
+# where the runs, logs and stop files go, and where finished cells are exported (relative to the checkout)
+root=$(realpath -m "${RUN_GRID_ROOT:-runs/grid}")
+export_to=$(realpath -m "${RUN_GRID_EXPORT:-results/exploration/runs}")
+mkdir -p "$root"
 
 lane() {
-    local name=$1; shift
-    for cell in $1; do
-        [ -f "runs/grid/stop_$name" ] && break
+    local name=$1 cells=$2 cell
+    local -a list=()
+    if [ "${cells:0:1}" != @ ]; then read -r -a list <<< "$cells"; fi
+    while true; do
+        [ -f "$root/stop_$name" ] && break
+        if [ "${cells:0:1}" = @ ]; then
+            cell=$(bash scripts/grid_queue.sh pop "${cells:1}" 2>> "$root/lane_$name.log") || break
+        else
+            cell=${list[0]:-}
+            list=("${list[@]:1}")
+        fi
+        [ -n "$cell" ] || break
         IFS=: read -r env method seed frames extra <<< "$cell"
         args=() tag=() folder=""
         if [ -n "${extra:-}" ]; then
@@ -55,11 +69,11 @@ lane() {
             case "$extra" in *compute_dtype=bfloat16*) folder="${folder:-$env}_bf16" ;; esac
             if [ -n "$folder" ]; then tag=(--tag "$folder"); fi
         fi
-        echo "$(date +%H:%M:%S) start $cell" >> "runs/grid/lane_$name.log"
-        (cd "$tree" && OMP_NUM_THREADS=1 PYTHONPATH="$tree" nice -n 19 .venv/bin/python benchmarks/exploration.py run --env "$env" \
-            --frames "$frames" --seeds "$seed" --methods "$method" ${tag[@]+"${tag[@]}"} --root "$repo/runs/grid" --export "$repo/results/exploration/runs" \
-            eval_every=0 ${args[@]+"${args[@]}"}) >> "runs/grid/lane_$name.log" 2>&1 || echo "$(date +%H:%M:%S) FAILED $cell" >> "runs/grid/lane_$name.log"
-        echo "$(date +%H:%M:%S) end $cell" >> "runs/grid/lane_$name.log"
+        echo "$(date +%H:%M:%S) start $cell" >> "$root/lane_$name.log"
+        (cd "$tree" && OMP_NUM_THREADS=1 PYTHONPATH="$tree" nice -n "$nice_level" .venv/bin/python benchmarks/exploration.py run --env "$env" \
+            --frames "$frames" --seeds "$seed" --methods "$method" ${tag[@]+"${tag[@]}"} --root "$root" --export "$export_to" \
+            eval_every=0 ${args[@]+"${args[@]}"}) >> "$root/lane_$name.log" 2>&1 || echo "$(date +%H:%M:%S) FAILED $cell" >> "$root/lane_$name.log"
+        echo "$(date +%H:%M:%S) end $cell" >> "$root/lane_$name.log"
     done
 }
 
