@@ -35,12 +35,13 @@ def test_a_queue_gives_its_cells_in_order_each_once_also_to_two_lanes_at_once(tm
     assert missing.returncode == 2 and "none.txt does not exist" in missing.stderr
 
 
-def test_two_lanes_share_one_queue_and_export_each_cell(tmp_path):
-    """The script end to end, on two tiny random-policy cells: each lane takes a cell from the one queue, runs
-    it in a frozen worktree of HEAD and exports it; the worktree is removed afterwards."""
+def test_a_lane_on_a_queue_and_a_lane_on_a_list_each_run_and_export_their_cells(tmp_path):
+    """The script end to end, on two tiny random-policy cells: lane A takes its cell from a queue file, lane B
+    from its list; each runs in a frozen worktree of HEAD and is exported; the worktree is removed afterwards.
+    (Two lanes on one queue are two pops of one file, tested above.)"""
     tiny = "num_envs=2,rollout_steps=64,pictures=false"
     queue = tmp_path / "queue.txt"
-    queue.write_text(f"multiroom:random:0:128:{tiny}\nmultiroom:random:1:128:{tiny}\n")
+    queue.write_text(f"# lane A's\nmultiroom:random:0:128:{tiny}\n")
     env = {
         **os.environ,
         "RUN_GRID_ROOT": str(tmp_path / "runs"),
@@ -49,7 +50,7 @@ def test_two_lanes_share_one_queue_and_export_each_cell(tmp_path):
     }
     trees = subprocess.run(["git", "worktree", "list"], cwd=ROOT, capture_output=True, text=True).stdout
     run = subprocess.run(
-        ["bash", "scripts/run_grid.sh", f"@{queue}", f"@{queue}"],
+        ["bash", "scripts/run_grid.sh", f"@{queue}", f"multiroom:random:1:128:{tiny}"],
         cwd=ROOT,
         env=env,
         capture_output=True,
@@ -58,9 +59,11 @@ def test_two_lanes_share_one_queue_and_export_each_cell(tmp_path):
     )
     logs = {name: (tmp_path / "runs" / f"lane_{name}.log").read_text() for name in "AB"}
     assert run.returncode == 0, (run.stderr[-2000:], logs)
-    assert queue.read_text() == ""
-    starts = [line.split(" start ")[1] for log in logs.values() for line in log.splitlines() if " start " in line]
-    assert sorted(starts) == [f"multiroom:random:{s}:128:{tiny}" for s in (0, 1)]
+    assert queue.read_text() == "# lane A's\n"
+    starts = {
+        n: [line.split(" start ")[1] for line in log.splitlines() if " start " in line] for n, log in logs.items()
+    }
+    assert starts == {"A": [f"multiroom:random:0:128:{tiny}"], "B": [f"multiroom:random:1:128:{tiny}"]}
     assert "FAILED" not in logs["A"] + logs["B"]
     for seed in (0, 1):
         cfg = json.loads((tmp_path / "export" / "multiroom" / "random" / f"seed{seed}" / "config.json").read_text())
