@@ -9,7 +9,14 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["exploration_curves", "plot_run_pictures", "plot_runs", "read_scalar", "redraw_run_pictures"]
+__all__ = [
+    "exploration_curves",
+    "plot_config_pictures",
+    "plot_run_pictures",
+    "plot_runs",
+    "read_scalar",
+    "redraw_run_pictures",
+]
 
 
 def read_scalar(run_dir: str | Path, metric: str, max_frames: int | None = None) -> np.ndarray:
@@ -207,7 +214,15 @@ def redraw_run_pictures(run_dir: str | Path) -> list[Path]:
     cfg, ckpt, estimator = load_run(run_dir)
     metrics = ExplorationMetrics()
     metrics.load_state_dict(ckpt["parts"]["metrics"])
-    frames = ckpt["counters"]["frames"]
+    return plot_config_pictures(run_dir, cfg, metrics, ckpt["counters"]["frames"], estimator=estimator)
+
+
+def plot_config_pictures(run_dir: str | Path, cfg, metrics, frames: int, *, estimator=None) -> list[Path]:
+    """:func:`plot_run_pictures` with the task settings (env, layout, MiniGrid view) of
+    the run's :class:`~torchrl_adventurer.config.PPOConfig` and a title naming its env,
+    estimator (and episodic bonus) and ``frames``: what a run draws when it ends and
+    :func:`redraw_run_pictures` draws again."""
+    episodic = "" if cfg.episodic == "none" else f" x episodic ({cfg.episodic})"
     return plot_run_pictures(
         run_dir,
         cfg.env,
@@ -215,11 +230,5 @@ def redraw_run_pictures(run_dir: str | Path) -> list[Path]:
         estimator=estimator,
         layout_seed=cfg.layout_seed,
         minigrid_obs=cfg.minigrid_obs,
-        title=run_title(cfg, frames),
+        title=f"{cfg.env}, {cfg.novelty}{episodic}, {frames:,} frames",
     )
-
-
-def run_title(cfg, frames: int) -> str:
-    """The pictures' title of a run: its env, estimator (and episodic bonus) and frames."""
-    episodic = "" if cfg.episodic == "none" else f" x episodic ({cfg.episodic})"
-    return f"{cfg.env}, {cfg.novelty}{episodic}, {frames:,} frames"

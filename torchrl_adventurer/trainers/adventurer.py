@@ -40,7 +40,7 @@ from ..metrics import ExplorationMetrics, Familiarity, ProgressPostfix, advantag
 from ..models import make_models, observation_norms
 from ..novelty import InverseDynamicsEmbedding, InverseDynamicsLoss, NoveltyTrainer
 from ..objectives import DualGAE
-from ..plotting import plot_run_pictures, run_title
+from ..plotting import plot_config_pictures
 from .evaluation import evaluate_policy
 from .novelty import make_novelty, warm_up_normalizer
 from .ppo import minibatch_update, ppo_update
@@ -370,14 +370,8 @@ class AdventurerTrainer:
                 self.shutdown()
                 bar.close()
         if cfg.pictures:
-            plot_run_pictures(
-                self.out,
-                cfg.env,
-                self.metrics,
-                estimator=self.novelty.estimator if self.novelty else None,
-                layout_seed=cfg.layout_seed,
-                minigrid_obs=cfg.minigrid_obs,
-                title=run_title(cfg, self.frames),
+            plot_config_pictures(
+                self.out, cfg, self.metrics, self.frames, estimator=self.novelty.estimator if self.novelty else None
             )
         return self.out
 
