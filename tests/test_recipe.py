@@ -570,6 +570,25 @@ def test_e3b_inverse_dynamics_embedding_trains_and_checkpoints(tmp_path):
         resumed.shutdown()
 
 
+def _scalars(out: Path) -> dict[str, str]:
+    root = out / "csv" / "scalars"
+    names = {str(f.relative_to(root)): f for f in sorted(root.rglob("*.csv"))}
+    return {n: f.read_text() for n, f in names.items() if not n.startswith("time/")}  # time/: wall-clock
+
+
+def test_a_seed_repeats_its_run_exactly_on_one_machine_and_thread_count(tmp_path):
+    # what docs/recipe.md#reproducibility promises: the same seed, code, machine and thread count log the
+    # same numbers, through the estimator, the normaliser, sampled actions and restores from the memory
+    args = ("env=montezuma", "resettable=true", "memory_size=4", "max_episode_steps=10", "rollout_steps=16")
+    args = (*args, "total_frames=64", "seed=3")
+    first, again = _scalars(_run(tmp_path / "a", *args)), _scalars(_run(tmp_path / "b", *args))
+    from_memory = [float(r.split(",")[1]) for r in first["train/episodes_from_memory.csv"].splitlines()]
+    assert max(from_memory) > 0 and "novelty/mean.csv" in first  # restores from the memory happened
+    assert first == again
+    other = _scalars(_run(tmp_path / "c", *args[:-1], "seed=4"))
+    assert other["novelty/mean.csv"] != first["novelty/mean.csv"]  # and the seed is what names it
+
+
 def test_an_adaptive_reset_share_runs_and_goes_into_the_checkpoint(tmp_path):
     out = _run(tmp_path, "env=multiroom", "resettable=true", "memory_probability=auto", "total_frames=192")
     share = load_checkpoint(out / "checkpoint.pt")["parts"]["reset_share"]
