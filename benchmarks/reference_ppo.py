@@ -19,6 +19,12 @@ concatenated). Each finished episode's ``is_success`` is logged with the step co
 recipe with ``novelty=none`` and the task's defaults; its ``train/success_rate`` is read from the
 run's CSV. ``compare`` bins both into ``--bin`` frame windows and reports the IQM over seeds
 [95 % bootstrap CI] per window, and the last window's per-seed values.
+
+``sb3`` and ``ours`` skip a seed that is finished (under ``--out``, or under ``--export`` when given)
+and ``ours`` resumes an unfinished one from its checkpoint (an ``sb3`` run starts again: it keeps no
+checkpoint); ``--export DIR`` copies each finished run's curves (not its checkpoint) to
+``DIR/ENV/{sb3,ours}/seedN``, where ``compare --root DIR/ENV`` reads them. The grid lanes run these as
+cells ``reference:{sb3,ours}:ENV_ID:SEED:FRAMES`` (``scripts/run_grid.sh``).
 """
 
 from __future__ import annotations
@@ -76,6 +82,7 @@ def run_sb3(env_id: str, frames: int, seed: int, out: Path) -> Path:
     torch.set_num_threads(1)
     dest = out / "sb3" / f"seed{seed}"
     dest.mkdir(parents=True, exist_ok=True)
+    (dest / "run.json").unlink(missing_ok=True)  # a run.json marks a finished run
     venv = VecNormalize(
         make_vec_env(lambda: Flat(gym.make(env_id)), n_envs=SB3_SETTINGS["n_envs"], seed=seed),
         norm_obs=True,
@@ -121,8 +128,61 @@ def random_success(env_id: str, episodes: int, seed: int = 0) -> float:
     return wins / episodes
 
 
+def frames_done(run: Path, impl: str) -> int:
+    """The frames a run (or its export) finished: ``run.json``'s for SB3, the last logged batch's for ours."""
+    if impl == "sb3":
+        info = run / "run.json"
+        return int(json.loads(info.read_text())["frames"]) if info.is_file() else 0
+    sps = run / "csv" / "scalars" / "time" / "sps.csv"
+    if not sps.is_file():
+        return 0
+    rows = [r for r in csv.reader(sps.open()) if r]
+    return int(float(rows[-1][0])) if rows else 0
+
+
+#: what an export keeps of a run: SB3's episodes and settings; our recipe's config and training curves
+EXPORTED = {
+    "sb3": ("episodes.csv", "run.json"),
+    "ours": ("config.json", "run_info.json", "csv/scalars/train", "csv/scalars/time/sps.csv"),
+}
+
+
+def export_run(run: Path, dest: Path, impl: str) -> Path:
+    import shutil
+
+    for name in EXPORTED[impl]:
+        src, to = run / name, dest / name
+        if src.is_dir():
+            shutil.copytree(src, to, dirs_exist_ok=True)
+        elif src.is_file():
+            to.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, to)
+    return dest
+
+
+def run_cell(impl: str, env_id: str, frames: int, seed: int, out: Path, export: Path | None, extra: list[str]) -> str:
+    """Run one seed unless it is finished: ``"exported"`` (the export holds it), ``"done"`` (``out``
+    does; exported now) or ``"ran"``."""
+    dest = out / env_id / impl / f"seed{seed}"
+    done_at = None if export is None else export / env_id / impl / f"seed{seed}"
+    if done_at is not None and frames_done(done_at, impl) >= frames:
+        return "exported"
+    if frames_done(dest, impl) >= frames:
+        status = "done"
+    else:
+        status = "ran"
+        run_sb3(env_id, frames, seed, out / env_id) if impl == "sb3" else run_ours(
+            env_id, frames, seed, out / env_id, extra
+        )
+    if done_at is not None:
+        export_run(dest, done_at, impl)
+    return status
+
+
 def run_ours(env_id: str, frames: int, seed: int, out: Path, extra: list[str]) -> Path:
+    """Our recipe's plain PPO on ``env_id``, resumed from its checkpoint if an earlier start left one."""
     dest = out / "ours" / f"seed{seed}"
+    ckpt = dest / "checkpoint.pt"
     cmd = [
         sys.executable,
         str(ROOT / "recipes" / "ppo_adventurer.py"),
@@ -134,6 +194,7 @@ def run_ours(env_id: str, frames: int, seed: int, out: Path, extra: list[str]) -
         "progress=false",
         f"output_dir={dest}",
         *extra,
+        *([f"resume={ckpt}"] if ckpt.is_file() else []),
     ]
     subprocess.run(cmd, check=True, cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"})
     return dest
@@ -259,6 +320,9 @@ def main(argv: list[str] | None = None) -> None:
         r.add_argument("--frames", type=int, required=True)
         r.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
         r.add_argument("--out", type=Path, default=ROOT / "runs" / "reference_ppo")
+        r.add_argument(
+            "--export", type=Path, default=None, help="copy finished runs' curves here; skip seeds found there"
+        )
         r.add_argument("extra", nargs="*", help="ours: recipe overrides (key=value)")
     rnd = sub.add_parser("random")
     rnd.add_argument("--env", required=True)
@@ -289,12 +353,11 @@ def main(argv: list[str] | None = None) -> None:
             ours = {label: Path(folder) for label, folder in (a.split("=", 1) for a in args.ours)}
         print(json.dumps(compare(args.env, args.root, args.bin, args.json, ours=ours)["arms"], indent=1))
         return
+    if args.cmd == "sb3" and args.extra:
+        raise SystemExit(f"sb3 runs with its documented defaults and takes no overrides, got {' '.join(args.extra)}")
     for seed in args.seeds:
-        out = args.out / args.env
-        if args.cmd == "sb3":
-            run_sb3(args.env, args.frames, seed, out)
-        else:
-            run_ours(args.env, args.frames, seed, out, args.extra)
+        status = run_cell(args.cmd, args.env, args.frames, seed, args.out, args.export, args.extra)
+        print(json.dumps({f"{args.cmd}/{args.env}/seed{seed}": status}))
 
 
 if __name__ == "__main__":

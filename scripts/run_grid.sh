@@ -10,6 +10,10 @@
 #
 # (MiniGrid's fixed-layout grid runs 16 envs x 128 steps, the other grids the recipe's 8 x 128: a cell
 # must carry its grid's settings; `exploration.py aggregate` names any setting the arms do not share.)
+# A cell reference:IMPL:ENV_ID:SEED:FRAMES[:extra] runs benchmarks/reference_ppo.py instead: IMPL sb3 (stable-baselines3's
+# PPO, in .venv-sb3: bash benchmarks/reference_ppo_venv.sh) or ours (the recipe's plain PPO, extra its overrides), e.g.
+# reference:sb3:FetchReach-v4:0:1000000; its runs go under runs/grid/reference_ppo, exported to
+# results/reference_ppo/runs (RUN_GRID_REFERENCE_EXPORT), where `reference_ppo.py compare --root .../ENV_ID` reads them.
 # A cell is env:method:seed:frames[:extra recipe args separated by commas], e.g.
 # multiroom:adventurer:0:1000000:layout_seed=none for the procedural layout (its runs go
 # under multiroom_procedural, in runs/grid and in the export; with minigrid_obs=symbolic too, under
@@ -41,10 +45,30 @@ else
     git worktree add -f "$tree" HEAD --detach > /dev/null
 fi
 ln -sfn "$repo/.venv" "$tree/.venv"
+if [ -d "$repo/.venv-sb3" ]; then ln -sfn "$repo/.venv-sb3" "$tree/.venv-sb3"; fi
 # where the runs, logs and stop files go, and where finished cells are exported (relative to the checkout)
 root=$(realpath -m "${RUN_GRID_ROOT:-runs/grid}")
 export_to=$(realpath -m "${RUN_GRID_EXPORT:-results/exploration/runs}")
+export_reference=$(realpath -m "${RUN_GRID_REFERENCE_EXPORT:-results/reference_ppo/runs}")
 mkdir -p "$root"
+
+reference_cell() {  # a lane's reference:IMPL:ENV_ID:SEED:FRAMES[:extra] cell
+    local name=$1 cell=$2 impl env_id seed frames extra python
+    local -a args=()
+    IFS=: read -r _ impl env_id seed frames extra <<< "$cell"
+    if [ -n "${extra:-}" ]; then IFS=, read -r -a args <<< "$extra"; fi
+    python=.venv/bin/python
+    if [ "$impl" = sb3 ]; then python=.venv-sb3/bin/python; fi
+    echo "$(date +%H:%M:%S) start $cell" >> "$root/lane_$name.log"
+    if [ ! -x "$tree/$python" ]; then
+        echo "$(date +%H:%M:%S) FAILED $cell: no $repo/${python%/bin/python} (bash benchmarks/reference_ppo_venv.sh makes it)" >> "$root/lane_$name.log"
+        return
+    fi
+    (cd "$tree" && OMP_NUM_THREADS=1 PYTHONPATH="$tree" nice -n "$nice_level" "$python" benchmarks/reference_ppo.py "$impl" --env "$env_id" \
+        --frames "$frames" --seeds "$seed" --out "$root/reference_ppo" --export "$export_reference" ${args[@]+"${args[@]}"}) \
+        >> "$root/lane_$name.log" 2>&1 || echo "$(date +%H:%M:%S) FAILED $cell" >> "$root/lane_$name.log"
+    echo "$(date +%H:%M:%S) end $cell" >> "$root/lane_$name.log"
+}
 
 lane() {
     local name=$1 cells=$2 cell
@@ -59,6 +83,10 @@ lane() {
             list=("${list[@]:1}")
         fi
         [ -n "$cell" ] || break
+        if [ "${cell%%:*}" = reference ]; then
+            reference_cell "$name" "$cell"
+            continue
+        fi
         IFS=: read -r env method seed frames extra <<< "$cell"
         args=() tag=() folder=""
         if [ -n "${extra:-}" ]; then

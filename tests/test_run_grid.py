@@ -38,19 +38,22 @@ def test_a_queue_gives_its_cells_in_order_each_once_also_to_two_lanes_at_once(tm
 def test_a_lane_on_a_queue_and_a_lane_on_a_list_each_run_and_export_their_cells(tmp_path):
     """The script end to end, on two tiny random-policy cells: lane A takes its cell from a queue file, lane B
     from its list; each runs in a frozen worktree of HEAD and is exported; the worktree is removed afterwards.
-    (Two lanes on one queue are two pops of one file, tested above.)"""
+    Lane B also runs a reference cell (our plain PPO on FetchReach, reference_ppo.py's), twice: the second
+    finds it exported. (Two lanes on one queue are two pops of one file, tested above.)"""
     tiny = "num_envs=2,rollout_steps=64,pictures=false"
+    reference = f"reference:ours:FetchReach-v4:0:128:{tiny}"
     queue = tmp_path / "queue.txt"
     queue.write_text(f"# lane A's\nmultiroom:random:0:128:{tiny}\n")
     env = {
         **os.environ,
         "RUN_GRID_ROOT": str(tmp_path / "runs"),
         "RUN_GRID_EXPORT": str(tmp_path / "export"),
+        "RUN_GRID_REFERENCE_EXPORT": str(tmp_path / "reference"),
         "RUN_GRID_NICE": "0",
     }
     trees = subprocess.run(["git", "worktree", "list"], cwd=ROOT, capture_output=True, text=True).stdout
     run = subprocess.run(
-        ["bash", "scripts/run_grid.sh", f"@{queue}", f"multiroom:random:1:128:{tiny}"],
+        ["bash", "scripts/run_grid.sh", f"@{queue}", f"multiroom:random:1:128:{tiny} {reference} {reference}"],
         cwd=ROOT,
         env=env,
         capture_output=True,
@@ -63,8 +66,17 @@ def test_a_lane_on_a_queue_and_a_lane_on_a_list_each_run_and_export_their_cells(
     starts = {
         n: [line.split(" start ")[1] for line in log.splitlines() if " start " in line] for n, log in logs.items()
     }
-    assert starts == {"A": [f"multiroom:random:0:128:{tiny}"], "B": [f"multiroom:random:1:128:{tiny}"]}
+    assert starts == {
+        "A": [f"multiroom:random:0:128:{tiny}"],
+        "B": [f"multiroom:random:1:128:{tiny}", reference, reference],
+    }
     assert "FAILED" not in logs["A"] + logs["B"]
+    statuses = [line for line in logs["B"].splitlines() if line.startswith('{"ours/')]
+    assert statuses == ['{"ours/FetchReach-v4/seed0": "ran"}', '{"ours/FetchReach-v4/seed0": "exported"}']
+    ours = tmp_path / "reference" / "FetchReach-v4" / "ours" / "seed0"
+    assert json.loads((ours / "config.json").read_text())["novelty"] == "none"
+    assert (ours / "csv" / "scalars" / "train" / "success_rate.csv").read_text().count("\n") == 2  # two batches
+    assert not (ours / "checkpoint.pt").exists()
     for seed in (0, 1):
         cfg = json.loads((tmp_path / "export" / "multiroom" / "random" / f"seed{seed}" / "config.json").read_text())
         assert cfg["seed"] == seed and cfg["policy"] == "random" and cfg["num_envs"] == 2 and cfg["eval_every"] == 0
