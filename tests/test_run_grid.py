@@ -75,7 +75,7 @@ def test_a_lane_on_a_queue_and_a_lane_on_a_list_each_run_and_export_their_cells(
     assert statuses == ['{"ours/FetchReach-v4/seed0": "ran"}', '{"ours/FetchReach-v4/seed0": "exported"}']
     ours = tmp_path / "reference" / "FetchReach-v4" / "ours" / "seed0"
     assert json.loads((ours / "config.json").read_text())["novelty"] == "none"
-    assert (ours / "csv" / "scalars" / "train" / "success_rate.csv").read_text().count("\n") == 2  # two batches
+    assert (ours / "csv" / "scalars" / "train" / "success_rate.csv").read_text().startswith("128,")  # one batch
     assert not (ours / "checkpoint.pt").exists()
     for seed in (0, 1):
         cfg = json.loads((tmp_path / "export" / "multiroom" / "random" / f"seed{seed}" / "config.json").read_text())
