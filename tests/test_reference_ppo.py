@@ -51,3 +51,44 @@ def test_compare_takes_several_of_our_arms_and_records_their_settings(ref, tmp_p
     assert report["arms"]["a"]["settings"] == {"ppo_epochs": 4, "gamma_ext": 0.99}  # recipe settings, not the seed
     with pytest.raises(SystemExit, match="no c runs under"):
         ref.compare("FetchReach-v4", tmp_path, 10, tmp_path / "x.json", ours={"c": tmp_path / "c"})
+
+
+def test_a_finished_seed_is_exported_once_and_then_skipped(ref, tmp_path, monkeypatch):
+    def never(*args):
+        raise AssertionError("a finished seed ran again")
+
+    monkeypatch.setattr(ref, "run_sb3", never)
+    monkeypatch.setattr(ref, "run_ours", never)
+    out, export = tmp_path / "runs", tmp_path / "export"
+    sb3 = out / "FetchReach-v4" / "sb3" / "seed0"
+    sb3.mkdir(parents=True)
+    (sb3 / "episodes.csv").write_text("50,0\n100,1\n")
+    (sb3 / "run.json").write_text(json.dumps({"frames": 100}))
+    ours = out / "FetchReach-v4" / "ours" / "seed0"
+    (ours / "csv" / "scalars" / "time").mkdir(parents=True)
+    (ours / "csv" / "scalars" / "time" / "sps.csv").write_text("64,900.0\n128,950.0\n")
+    (ours / "checkpoint.pt").write_bytes(b"not exported")
+    for impl in ("sb3", "ours"):
+        assert ref.run_cell(impl, "FetchReach-v4", 100, 0, out, export, []) == "done"
+        assert ref.run_cell(impl, "FetchReach-v4", 100, 0, out, export, []) == "exported"
+    assert (export / "FetchReach-v4" / "sb3" / "seed0" / "episodes.csv").read_text() == "50,0\n100,1\n"
+    assert ref.frames_done(export / "FetchReach-v4" / "ours" / "seed0", "ours") == 128
+    assert not (export / "FetchReach-v4" / "ours" / "seed0" / "checkpoint.pt").exists()
+    # an unfinished seed runs: SB3 from the start (no run.json yet), ours from its checkpoint
+    (sb3 / "run.json").unlink()
+    with pytest.raises(AssertionError, match="ran again"):
+        ref.run_cell("sb3", "FetchReach-v4", 100, 0, out, None, [])
+    assert ref.run_cell("ours", "FetchReach-v4", 128, 0, out, None, []) == "done"
+    with pytest.raises(AssertionError, match="ran again"):
+        ref.run_cell("ours", "FetchReach-v4", 129, 0, out, None, [])
+
+
+def test_our_unfinished_seed_resumes_from_its_checkpoint(ref, tmp_path, monkeypatch):
+    commands = []
+    monkeypatch.setattr(ref.subprocess, "run", lambda cmd, **kw: commands.append(cmd))
+    ref.run_ours("FetchReach-v4", 1000, 0, tmp_path, ["num_envs=2"])
+    (tmp_path / "ours" / "seed0").mkdir(parents=True)
+    (tmp_path / "ours" / "seed0" / "checkpoint.pt").write_bytes(b"")
+    ref.run_ours("FetchReach-v4", 1000, 0, tmp_path, ["num_envs=2"])
+    assert not any(a.startswith("resume=") for a in commands[0])
+    assert commands[1][-1] == f"resume={tmp_path / 'ours' / 'seed0' / 'checkpoint.pt'}" and "num_envs=2" in commands[1]
