@@ -73,6 +73,13 @@ METHODS = {
     "adventurer_e3b": ["novelty=bigan", "episodic=product", "episodic_embedding=inverse_dynamics"],
     # the share of resets from memory adapts to how often fresh starts still reach new states
     "adventurer_reset_auto": ["novelty=bigan", "resettable=true", "memory_probability=auto"],
+    # ... or to how far episodes from the env's start lag those from the memory in success
+    "adventurer_reset_success": [
+        "novelty=bigan",
+        "resettable=true",
+        "memory_probability=auto",
+        "memory_share_rule=success_gap",
+    ],
     # one estimator of the BiGAN and RND, their standardised scores averaged
     "ensemble": ["novelty=bigan+rnd"],
     # the paper's method as written: Eq. 5's normaliser (every other arm takes --intrinsic-norm, RND's)

@@ -52,6 +52,11 @@ VALIDATE_CASES = [
         ["memory_probability=0.5"],
         r"memory_probability is a resettable=true key: set resettable=true",
     ),
+    (
+        "memory_share_rule",
+        ["resettable=true", "memory_share_rule=success_gap"],
+        r"memory_share_rule=success_gap sets an adaptive share: set memory_probability=auto",
+    ),
     # names both keys and neither value (see the report)
     ("eval_every", ["eval_every=-1"], r"eval_every must be >= 0 \(0: no evaluation\), got -1"),
     ("eval_max_steps", ["eval_max_steps=0"], r"eval_max_steps must be positive, got 0"),

@@ -19,6 +19,7 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "adventurer_episodic": "multiroom / ppo + bigan x episodic",
     "adventurer_e3b": "multiroom / ppo + bigan x episodic (E3B's embedding)",
     "adventurer_reset_auto": "multiroom / ppo + bigan / resettable, adaptive share of resets",
+    "adventurer_reset_success": "multiroom / ppo + bigan / resettable, adaptive share of resets (success gap)",
     "ensemble": "multiroom / ppo + bigan+rnd",
     "adventurer_eq5": "multiroom / ppo + bigan (Eq. 5)",
 }
@@ -41,10 +42,13 @@ def _rows(run: Path, metric: str) -> list[tuple[float, float]]:
     return [(float(a), float(b)) for a, b in (line.split(",") for line in f.read_text().splitlines() if line.strip())]
 
 
-def test_every_arm_is_a_valid_config_with_its_own_curve_label():
+def test_every_arm_is_a_valid_config_with_its_own_curve_label(tmp_path):
     """Each arm's recipe overrides build a config (the arm's keys, the grid's normaliser for estimator arms) and
     its curves get a label of their own (no two arms drawn as one)."""
+    import dataclasses
+
     from torchrl_adventurer.config import parse_overrides
+    from torchrl_adventurer.plotting import _label
 
     mod = _exploration()
     assert set(LABELS) == set(mod.METHODS)
@@ -52,10 +56,15 @@ def test_every_arm_is_a_valid_config_with_its_own_curve_label():
         cfg = parse_overrides(["env=multiroom", *mod.arm_args(method, "rnd")])
         expected_norm = "eq5" if method in ("adventurer_eq5",) or cfg.novelty == "none" else "rnd"
         assert cfg.intrinsic_norm == expected_norm, method
+        (tmp_path / method).mkdir()
+        (tmp_path / method / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
+        assert _label(tmp_path / method) == LABELS[method]
     cfg = parse_overrides(["env=multiroom", *mod.arm_args("adventurer_reset", "rnd")])
     assert cfg.novelty == "bigan" and cfg.resettable and cfg.memory_probability == 1.0
     cfg = parse_overrides(["env=multiroom", *mod.arm_args("adventurer_reset_auto", "rnd")])
-    assert cfg.resettable and cfg.memory_probability == "auto"
+    assert cfg.resettable and cfg.memory_probability == "auto" and cfg.memory_share_rule == "new_states"
+    cfg = parse_overrides(["env=multiroom", *mod.arm_args("adventurer_reset_success", "rnd")])
+    assert cfg.memory_probability == "auto" and cfg.memory_share_rule == "success_gap"
     assert parse_overrides(["env=multiroom", *mod.arm_args("ensemble", "rnd")]).novelty == "bigan+rnd"
     assert parse_overrides(["env=multiroom", *mod.arm_args("adventurer_episodic", "rnd")]).episodic == "product"
 

@@ -111,6 +111,7 @@ def make_worker_env(
     memory_weighting: str = "uniform",
     epoch_length: int | None = None,
     memory_probability: float | str = 1.0,
+    memory_share_rule: str = "new_states",
     **env_kwargs,
 ) -> EnvBase:
     """Worker ``worker``'s envs (:func:`~torchrl_adventurer.envs.factory.make_env`
@@ -121,7 +122,8 @@ def make_worker_env(
     (one collector batch of the worker), in a :class:`ResetToNovelState` over
     :class:`~torchrl_adventurer.envs.EnvSnapshot` that starts a reset from
     memory with probability ``memory_probability`` (``"auto"``: an
-    :class:`~torchrl_adventurer.envs.AdaptiveResetShare`). Picklable as a
+    :class:`~torchrl_adventurer.envs.AdaptiveResetShare` with rule
+    ``memory_share_rule``). Picklable as a
     ``functools.partial``, for collector workers."""
     if memory_size is not None and novelty is None:
         raise ValueError("the resettable premise (memory_size) needs a novelty estimator to rank states by")
@@ -136,7 +138,7 @@ def make_worker_env(
     if novelty is not None:
         env.append_transform(_copy(novelty))
     if memory_size is not None:
-        share = AdaptiveResetShare() if memory_probability == "auto" else memory_probability
+        share = AdaptiveResetShare(rule=memory_share_rule) if memory_probability == "auto" else memory_probability
         env.append_transform(
             ResetToNovelState(
                 NoveltyMemory(memory_size, weighting=memory_weighting, epoch_length=epoch_length, seed=seed + worker),

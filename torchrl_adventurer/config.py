@@ -53,6 +53,7 @@ GROUPS = {
         "memory_size",
         "memory_weighting",
         "memory_probability",
+        "memory_share_rule",
     ),
     "ppo": (
         "lr",
@@ -225,12 +226,15 @@ class PPOConfig:
     memory_weighting: Literal["uniform", "novelty"] = "uniform"
     memory_probability: float | Literal["auto"] = 1.0
     """chance that a reset starts from a memory state (from the second epoch on); ``auto``: a share that
-    adapts each epoch to how often episodes from the env's start still reach states above the memory's bar
-    (``envs.AdaptiveResetShare``: from 0.5, within [0.1, 0.9]).
+    adapts each epoch, within [0.1, 0.9], by ``memory_share_rule`` (``envs.AdaptiveResetShare``).
     1.0 (Appendix A) starts every episode from memory, so once the start is
     familiar the policy never trains from it (MiniGrid's resettable arm learns
     the goal from memory states, not from the env's start); below 1 the other
     episodes start where the env starts"""
+    memory_share_rule: Literal["new_states", "success_gap"] = "new_states"
+    """``memory_probability=auto``'s rule: ``new_states``, from 0.5 towards the share of fresh-start episodes
+    that reach no state above the memory's bar; ``success_gap``, 0.9 while episodes from the env's start
+    succeed as often as those from the memory, lower as they lag (0.1 when none succeeds)"""
     # ---- PPO: none takes the task's setting (envs.factory.PPO_DEFAULTS; --help lists them)
     lr: float | None = None
     """Adam learning rate of the policy and the critics"""
@@ -372,6 +376,10 @@ class PPOConfig:
             errs.append("resettable=true needs a novelty estimator (novelty=none has no novelty to rank states by)")
         if not self.resettable and self.memory_probability != 1.0:
             errs.append("memory_probability is a resettable=true key: set resettable=true")
+        if self.memory_share_rule != "new_states" and self.memory_probability != "auto":
+            errs.append(
+                f"memory_share_rule={self.memory_share_rule} sets an adaptive share: set memory_probability=auto"
+            )
         if self.eval_every < 0:
             errs.append(f"eval_every must be >= 0 (0: no evaluation), got {self.eval_every}")
         if self.eval_max_steps <= 0:

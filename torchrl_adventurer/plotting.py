@@ -40,8 +40,9 @@ def _label(run_dir: Path) -> str:
         resets = ""
         if c.get("resettable"):
             p = c.get("memory_probability", 1.0)
+            rule = " (success gap)" if c.get("memory_share_rule", "new_states") == "success_gap" else ""
             resets = " / resettable" + (
-                "" if p == 1.0 else ", adaptive share of resets" if p == "auto" else f", {p:g} of resets"
+                "" if p == 1.0 else f", adaptive share of resets{rule}" if p == "auto" else f", {p:g} of resets"
             )
         bonus = "ppo" if novelty == "none" else f"ppo + {novelty}"
         if c.get("episodic", "none") != "none":

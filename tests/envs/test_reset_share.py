@@ -69,3 +69,72 @@ def test_epochs_without_a_fresh_start_keep_the_share():
     assert copy.probability == share.probability
     with pytest.raises(ValueError, match="low <= initial <= high"):
         AdaptiveResetShare(initial=0.95)
+
+
+def test_the_success_gap_share_trains_from_the_start_while_it_lags_the_memory():
+    share = AdaptiveResetShare(rule="success_gap", initial=0.5, low=0.1, high=0.9, smoothing=0.5)
+
+    def epoch(memory: tuple[int, int], start: tuple[int, int]) -> float:  # (episodes, successes) of each kind
+        for from_memory, (n, wins) in ((True, memory), (False, start)):
+            for k in range(n):
+                share.episode_ended(from_memory=from_memory, reached_new=True, succeeded=k < wins)
+        share.epoch_ended()
+        return share.probability
+
+    assert epoch((0, 0), (0, 0)) == 0.5  # no episode ended: the share stays
+    assert epoch((0, 0), (4, 0)) == 0.9  # nothing found yet: explore from the memory
+    # running sums of (episodes, successes), w = 0.5: memory (2, 1), start (4 * 0.5, 0) decayed to (1, 0)
+    assert epoch((4, 2), (0, 0)) == pytest.approx(0.1)  # the memory succeeds (s_m 0.5), the start not (s_s 0)
+    # memory (0.5 * 2 + 0.5 * 4, 0.5 * 1 + 0.5 * 2) = (3, 1.5), s_m 0.5; start (0.5 + 2, 0.5) = (2.5, 0.5), s_s 0.2
+    assert epoch((4, 2), (4, 1)) == pytest.approx(0.1 + 0.8 * 0.2 / 0.5)
+    assert share.success_rates() == pytest.approx((0.5, 0.2))
+    assert epoch((0, 0), (8, 8)) == 0.9  # the start caught up (s_s 4.25 / 5.25 > s_m 0.5): explore again
+    copy = AdaptiveResetShare(rule="success_gap")
+    copy.load_state_dict(share.state_dict())
+    assert copy.success_rates() == share.success_rates() and copy.probability == 0.9
+    with pytest.raises(ValueError, match="the checkpoint's success_gap: set memory_share_rule=success_gap"):
+        AdaptiveResetShare().load_state_dict(share.state_dict())
+    with pytest.raises(ValueError, match="rule must be one of new_states, success_gap, got 'often'"):
+        AdaptiveResetShare(rule="often")
+
+
+class _Outcome(Transform):
+    """Scripts each episode's outcome: odd-numbered episodes succeed, through ``is_success`` or, with
+    ``by_reward``, without that key and with a positive reward instead (an Atari-like task)."""
+
+    def __init__(self, by_reward: bool):
+        super().__init__(in_keys=[], out_keys=[])
+        self.by_reward, self.episode = by_reward, 0
+
+    def _step(self, td, next_td):
+        won = self.episode % 2 == 1
+        if self.by_reward:
+            next_td = next_td.exclude("is_success")
+            next_td.set("reward", torch.full_like(next_td["reward"], 1.0 if won else 0.0))
+        else:
+            next_td.set("is_success", torch.full_like(next_td["is_success"], won))
+        if next_td["done"].any():
+            self.episode += 1
+        return next_td
+
+
+class _Spy(AdaptiveResetShare):
+    def __init__(self):
+        super().__init__(rule="success_gap")
+        self.outcomes = []
+
+    def episode_ended(self, *, from_memory, reached_new, succeeded=False):
+        self.outcomes.append(succeeded)
+        super().episode_ended(from_memory=from_memory, reached_new=reached_new, succeeded=succeeded)
+
+
+@pytest.mark.parametrize("by_reward", [False, True])
+def test_reset_to_novel_state_tells_the_share_which_episodes_succeeded(by_reward):
+    share = _Spy()
+    reset = ResetToNovelState(NoveltyMemory(2, epoch_length=10, seed=0), probability=share, admit_delay=0)
+    env = TransformedEnv(
+        make_single_env("multiroom", max_episode_steps=5),
+        Compose(EnvSnapshot(), _Novelty(True), _Outcome(by_reward), reset),
+    )
+    env.rollout(30, break_when_any_done=False)
+    assert share.outcomes == [False, True, False, True, False, True]

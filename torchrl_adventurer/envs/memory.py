@@ -346,22 +346,39 @@ class AdaptiveResetShare:
     Appendix A restores a memory state at every reset; on a task whose start
     the policy must learn from (MiniGrid's fixed layout) the policy then never
     trains from it, and on one whose start is familiar at once (Montezuma's
-    first room) every fresh start is wasted. The rule reacts to how often
-    episodes from the env's own start still reach new states: an episode
-    *reaches new states* if some state of it is more novel than the least
-    novel state of the previous epoch's memory (the top ``K`` of that epoch).
-    Over the episodes from the env's start that ended in an epoch, with ``q``
-    the share that reached new states::
+    first room) every fresh start is wasted. Two rules set the share ``p``,
+    each clipped to ``[low, high]`` (both kinds of episode stay, so the
+    signal stays measured):
 
-        p <- clip((1 - w) p + w (1 - q), low, high)
+    * ``rule="new_states"`` reacts to how often episodes from the env's own
+      start still reach new states: an episode *reaches new states* if some
+      state of it is more novel than the least novel state of the previous
+      epoch's memory (the top ``K`` of that epoch). Over the episodes from the
+      env's start that ended in an epoch, with ``q`` the share that reached
+      new states::
 
-    so fresh starts that keep finding new states pull the share down (train
-    from the start), and fresh starts that find nothing push it up (explore
-    from the memory). ``low`` > 0 and ``high`` < 1 keep both kinds of
-    episode, so ``q`` stays measured. An epoch without such an episode keeps
-    ``p``.
+          p <- clip((1 - w) p + w (1 - q), low, high)
+
+      so fresh starts that keep finding new states pull the share down, and
+      fresh starts that find nothing push it up. An epoch without such an
+      episode keeps ``p``. A long episode nearly always holds one state above
+      a top-``K`` bar, so on Montezuma ``q`` stays near 1 and ``p`` at ``low``.
+    * ``rule="success_gap"`` reacts to what the policy can do from each kind
+      of start: ``s_m`` and ``s_s``, the success rates of the episodes from the
+      memory and from the env's start (an episode succeeds if it reached the
+      goal, ``is_success``, or, on a task without one, earned a positive
+      extrinsic reward), each a running rate over epochs (``w``-weighted
+      sums of successes and of episodes)::
+
+          p <- high                                    while s_m <= s_s
+          p <- low + (high - low) * s_s / s_m          once the start lags
+
+      Nothing found yet, or found from the start as often as from the memory:
+      explore from the memory (Appendix A); the memory's episodes succeed where
+      the start's do not: train from the start, until it catches up.
 
     Keyword Args:
+        rule: ``"new_states"`` or ``"success_gap"``. Default: ``"new_states"``.
         initial: the share before any epoch. Default: 0.5.
         low: the share's lower bound. Default: 0.1.
         high: the share's upper bound. Default: 0.9.
@@ -373,13 +390,31 @@ class AdaptiveResetShare:
         ...     share.episode_ended(from_memory=False, reached_new=reached)
         >>> share.epoch_ended(); round(share.probability, 3)  # q = 0.25: 0.8 * 0.5 + 0.2 * 0.75
         0.55
+        >>> gap = AdaptiveResetShare(rule="success_gap")
+        >>> gap.episode_ended(from_memory=True, reached_new=False, succeeded=True)
+        >>> gap.episode_ended(from_memory=False, reached_new=False, succeeded=False)
+        >>> gap.epoch_ended(); round(gap.probability, 3)  # s_m = 1 > s_s = 0: train from the start
+        0.1
     """
 
-    def __init__(self, *, initial: float = 0.5, low: float = 0.1, high: float = 0.9, smoothing: float = 0.2):
+    RULES = ("new_states", "success_gap")
+
+    def __init__(
+        self,
+        *,
+        rule: str = "new_states",
+        initial: float = 0.5,
+        low: float = 0.1,
+        high: float = 0.9,
+        smoothing: float = 0.2,
+    ):
+        if rule not in self.RULES:
+            raise ValueError(f"rule must be one of {', '.join(self.RULES)}, got {rule!r}")
         if not 0.0 <= low <= initial <= high <= 1.0:
             raise ValueError(f"need 0 <= low <= initial <= high <= 1, got low={low}, initial={initial}, high={high}")
         if not 0.0 < smoothing <= 1.0:
             raise ValueError(f"smoothing must lie in (0, 1], got {smoothing}")
+        self.rule = rule
         self.probability, self.low, self.high, self.smoothing = (
             float(initial),
             float(low),
@@ -387,28 +422,64 @@ class AdaptiveResetShare:
             float(smoothing),
         )
         self._ended = self._reached = 0
+        # success_gap: this epoch's [episodes, successes] from the memory and from the start, and their running sums
+        self._epoch = {"memory": [0, 0], "start": [0, 0]}
+        self._running = {"memory": [0.0, 0.0], "start": [0.0, 0.0]}
 
-    def episode_ended(self, *, from_memory: bool, reached_new: bool) -> None:
+    def episode_ended(self, *, from_memory: bool, reached_new: bool, succeeded: bool = False) -> None:
         if not from_memory:
             self._ended += 1
             self._reached += bool(reached_new)
+        counts = self._epoch["memory" if from_memory else "start"]
+        counts[0] += 1
+        counts[1] += bool(succeeded)
+
+    def success_rates(self) -> tuple[float | None, float | None]:
+        """``(s_m, s_s)``: the running success rates from the memory and from the start (None: no episode yet)."""
+        return tuple(w / n if n > 0 else None for n, w in (self._running["memory"], self._running["start"]))
 
     def epoch_ended(self) -> None:
-        if self._ended:
-            q = self._reached / self._ended
-            p = (1 - self.smoothing) * self.probability + self.smoothing * (1 - q)
-            self.probability = min(self.high, max(self.low, p))
+        if self.rule == "new_states":
+            if self._ended:
+                q = self._reached / self._ended
+                p = (1 - self.smoothing) * self.probability + self.smoothing * (1 - q)
+                self.probability = min(self.high, max(self.low, p))
+        else:
+            w = self.smoothing
+            for kind, (n, wins) in self._epoch.items():
+                run = self._running[kind]
+                if n or run[0]:
+                    run[0], run[1] = (1 - w) * run[0] + w * n, (1 - w) * run[1] + w * wins
+            s_m, s_s = self.success_rates()
+            if s_m is not None or s_s is not None:
+                s_m, s_s = s_m or 0.0, s_s or 0.0
+                gap = s_m > s_s
+                self.probability = self.low + (self.high - self.low) * s_s / s_m if gap else self.high
         self._ended = self._reached = 0
+        self._epoch = {"memory": [0, 0], "start": [0, 0]}
 
     def state_dict(self) -> dict:
-        return {"probability": self.probability, "ended": self._ended, "reached": self._reached}
+        return {
+            "rule": self.rule,
+            "probability": self.probability,
+            "ended": self._ended,
+            "reached": self._reached,
+            "epoch": {k: list(v) for k, v in self._epoch.items()},
+            "running": {k: list(v) for k, v in self._running.items()},
+        }
 
     def load_state_dict(self, state: dict) -> None:
+        rule = state.get("rule", "new_states")  # checkpoints from before success_gap hold new_states' state
+        if rule != self.rule:
+            raise ValueError(f"this share's rule is {self.rule}, the checkpoint's {rule}: set memory_share_rule={rule}")
         self.probability, self._ended, self._reached = (
             float(state["probability"]),
             int(state["ended"]),
             int(state["reached"]),
         )
+        if "epoch" in state:
+            self._epoch = {k: [int(a) for a in v] for k, v in state["epoch"].items()}
+            self._running = {k: [float(a) for a in v] for k, v in state["running"].items()}
 
 
 class ResetToNovelState(Transform):
@@ -458,6 +529,11 @@ class ResetToNovelState(Transform):
             (Montezuma's death sequence is about 12 agent steps long).
         lives_key: the observation key of the lives count. Default: ``"lives"``
             (ignored when the env has no such key).
+        success_key: where the env reports reaching the goal; the
+            ``success_gap`` share counts an episode with it (or, on an env
+            without it, with a positive ``reward_key``) as a success.
+            Default: ``"is_success"``.
+        reward_key: the extrinsic reward. Default: ``"reward"``.
         state_key: :class:`EnvSnapshot`'s key of the env's encoded state. Default: ``"env_state"``.
         request_key: :class:`EnvSnapshot`'s key of a state to restore at reset. Default: ``"restore_state"``.
         restore_key: :class:`EnvSnapshot`'s key of whether to restore it. Default: ``"restore"``.
@@ -471,6 +547,8 @@ class ResetToNovelState(Transform):
         probability: float | AdaptiveResetShare = 1.0,
         admit_delay: int = 12,
         lives_key: NestedKey = K.LIVES,
+        success_key: NestedKey = K.IS_SUCCESS,
+        reward_key: NestedKey = "reward",
         state_key: NestedKey = K.ENV_STATE,
         request_key: NestedKey = K.RESTORE_STATE,
         restore_key: NestedKey = K.RESTORE,
@@ -489,6 +567,7 @@ class ResetToNovelState(Transform):
         self._probability = None if self.share is not None else float(probability)
         self.admit_delay = int(admit_delay)
         self.novelty_key, self.lives_key = novelty_key, lives_key
+        self.success_key, self.reward_key = success_key, reward_key
         self.state_key, self.request_key, self.restore_key = state_key, request_key, restore_key
         self._rng = random.Random(None if memory.seed is None else memory.seed + 1)
         self._from_memory: torch.Tensor | None = None
@@ -497,6 +576,7 @@ class ResetToNovelState(Transform):
         self._pending: list[deque] = []
         self._lives: list[int | None] = []
         self._reached: list[bool] = []  # per env: the running episode reached a state above the memory's bar
+        self._succeeded: list[bool] = []  # per env: the running episode reached the goal (or a positive reward)
         self.dropped_near_death = 0
         self.admitted = 0
 
@@ -508,7 +588,8 @@ class ResetToNovelState(Transform):
     def _num_envs(self, shape: torch.Size) -> int:
         n = shape.numel()
         if len(self._pending) != n:
-            self._pending, self._lives, self._reached = [deque() for _ in range(n)], [None] * n, [False] * n
+            self._pending, self._lives = [deque() for _ in range(n)], [None] * n
+            self._reached, self._succeeded = [False] * n, [False] * n
         return n
 
     def _flag_buffer(self, shape: torch.Size) -> torch.Tensor:
@@ -542,11 +623,18 @@ class ResetToNovelState(Transform):
         if self.share is not None:
             bar = self.memory.stats()[0] if self.memory.previous_size else math.inf
             flags = self._flag_buffer(next_tensordict.batch_size).view(-1).tolist()
+            success = next_tensordict.get(self.success_key, None)
+            if success is None:  # a task without a goal flag (Atari): any positive extrinsic reward
+                success = next_tensordict.get(self.reward_key) > 0
+            success = success.reshape(n, -1).any(-1).tolist()
             for i, b in enumerate(novelty):
                 self._reached[i] = self._reached[i] or b > bar
+                self._succeeded[i] = self._succeeded[i] or success[i]
                 if done[i]:
-                    self.share.episode_ended(from_memory=flags[i], reached_new=self._reached[i])
-                    self._reached[i] = False
+                    self.share.episode_ended(
+                        from_memory=flags[i], reached_new=self._reached[i], succeeded=self._succeeded[i]
+                    )
+                    self._reached[i] = self._succeeded[i] = False
         epochs = self.memory.epochs
         for i, b in enumerate(novelty):
             pending = self._pending[i]

@@ -222,6 +222,7 @@ class AdventurerTrainer:
                 memory_size=cfg.memory_size,
                 memory_weighting=cfg.memory_weighting,
                 memory_probability=cfg.memory_probability,
+                memory_share_rule=cfg.memory_share_rule,
                 epoch_length=per_worker * cfg.rollout_steps,
             )
             if cfg.resettable
