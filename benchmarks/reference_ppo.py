@@ -169,11 +169,12 @@ def run_cell(impl: str, env_id: str, frames: int, seed: int, out: Path, export: 
         return "exported"
     if frames_done(dest, impl) >= frames:
         status = "done"
+    elif impl == "sb3":
+        status = "ran"
+        run_sb3(env_id, frames, seed, out / env_id)
     else:
         status = "ran"
-        run_sb3(env_id, frames, seed, out / env_id) if impl == "sb3" else run_ours(
-            env_id, frames, seed, out / env_id, extra
-        )
+        run_ours(env_id, frames, seed, out / env_id, extra)
     if done_at is not None:
         export_run(dest, done_at, impl)
     return status
