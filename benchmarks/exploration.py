@@ -80,6 +80,13 @@ METHODS = {
         "memory_probability=auto",
         "memory_share_rule=success_gap",
     ],
+    # ... or, once anything succeeded, to the start's own success rate
+    "adventurer_reset_start": [
+        "novelty=bigan",
+        "resettable=true",
+        "memory_probability=auto",
+        "memory_share_rule=start_success",
+    ],
     # one estimator of the BiGAN and RND, their standardised scores averaged
     "ensemble": ["novelty=bigan+rnd"],
     # the paper's method as written: Eq. 5's normaliser (every other arm takes --intrinsic-norm, RND's)

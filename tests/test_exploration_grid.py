@@ -20,6 +20,7 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "adventurer_e3b": "multiroom / ppo + bigan x episodic (E3B's embedding)",
     "adventurer_reset_auto": "multiroom / ppo + bigan / resettable, adaptive share of resets",
     "adventurer_reset_success": "multiroom / ppo + bigan / resettable, adaptive share of resets (success gap)",
+    "adventurer_reset_start": "multiroom / ppo + bigan / resettable, adaptive share of resets (start success)",
     "ensemble": "multiroom / ppo + bigan+rnd",
     "adventurer_eq5": "multiroom / ppo + bigan (Eq. 5)",
 }

@@ -589,7 +589,7 @@ def test_a_seed_repeats_its_run_exactly_on_one_machine_and_thread_count(tmp_path
     assert other["novelty/mean.csv"] != first["novelty/mean.csv"]  # and the seed is what names it
 
 
-@pytest.mark.parametrize("rule", ["new_states", "success_gap"])
+@pytest.mark.parametrize("rule", ["new_states", "success_gap", "start_success"])
 def test_an_adaptive_reset_share_runs_and_goes_into_the_checkpoint(rule, tmp_path):
     args = ("env=multiroom", "resettable=true", "memory_probability=auto", f"memory_share_rule={rule}")
     out = _run(tmp_path, *args, "total_frames=192", "max_episode_steps=16")

@@ -94,7 +94,7 @@ def test_the_success_gap_share_trains_from_the_start_while_it_lags_the_memory():
     assert copy.success_rates() == share.success_rates() and copy.probability == 0.9
     with pytest.raises(ValueError, match="the checkpoint's success_gap: set memory_share_rule=success_gap"):
         AdaptiveResetShare().load_state_dict(share.state_dict())
-    with pytest.raises(ValueError, match="rule must be one of new_states, success_gap, got 'often'"):
+    with pytest.raises(ValueError, match="rule must be one of new_states, success_gap, start_success, got 'often'"):
         AdaptiveResetShare(rule="often")
 
 
@@ -138,3 +138,25 @@ def test_reset_to_novel_state_tells_the_share_which_episodes_succeeded(by_reward
     )
     env.rollout(30, break_when_any_done=False)
     assert share.outcomes == [False, True, False, True, False, True]
+
+
+def test_the_start_success_share_explores_until_a_success_then_follows_the_starts_rate():
+    share = AdaptiveResetShare(rule="start_success", initial=0.5, low=0.1, high=0.9, smoothing=0.5)
+
+    def epoch(memory: tuple[int, int], start: tuple[int, int]) -> float:  # (episodes, successes) of each kind
+        for from_memory, (n, wins) in ((True, memory), (False, start)):
+            for k in range(n):
+                share.episode_ended(from_memory=from_memory, reached_new=False, succeeded=k < wins)
+        share.epoch_ended()
+        return share.probability
+
+    assert epoch((0, 0), (0, 0)) == 0.5  # no episode ended: the share stays
+    assert epoch((4, 0), (4, 0)) == 0.9  # nothing found yet: explore from the memory
+    assert epoch((4, 1), (0, 0)) == pytest.approx(0.1) and share.found  # found from the memory; s_s 0 of 1.0
+    # start sums (episodes, successes), w = 0.5: (0.5 * 1 + 0.5 * 4, 0.5 * 0 + 0.5 * 3) = (2.5, 1.5), s_s 0.6
+    assert epoch((0, 0), (4, 3)) == pytest.approx(0.1 + 0.8 * 0.6)
+    # the memory's rate fading does not move it (success_gap's failure): only the start's does
+    assert epoch((8, 0), (0, 0)) == pytest.approx(0.1 + 0.8 * 0.6)
+    copy = AdaptiveResetShare(rule="start_success")
+    copy.load_state_dict(share.state_dict())
+    assert copy.found and copy.probability == share.probability

@@ -375,10 +375,22 @@ class AdaptiveResetShare:
 
       Nothing found yet, or found from the start as often as from the memory:
       explore from the memory (Appendix A); the memory's episodes succeed where
-      the start's do not: train from the start, until it catches up.
+      the start's do not: train from the start, until it catches up. Both
+      rates can be tiny (the memory's fades once its states move away from
+      the goal), and then one lucky success from the start turns the share
+      back up: on MultiRoom it went back to 0.9 with the start still failing.
+    * ``rule="start_success"`` reads the start's own success rate ``s_s``
+      (as above) and whether anything succeeded yet::
+
+          p <- high                                    until some episode succeeds
+          p <- low + (high - low) * s_s                from then on
+
+      Explore from the memory until the goal is found (from either kind of
+      start); then train from the env's start, handing episodes back to the
+      memory as the start's success rate climbs.
 
     Keyword Args:
-        rule: ``"new_states"`` or ``"success_gap"``. Default: ``"new_states"``.
+        rule: ``"new_states"``, ``"success_gap"`` or ``"start_success"``. Default: ``"new_states"``.
         initial: the share before any epoch. Default: 0.5.
         low: the share's lower bound. Default: 0.1.
         high: the share's upper bound. Default: 0.9.
@@ -397,7 +409,7 @@ class AdaptiveResetShare:
         0.1
     """
 
-    RULES = ("new_states", "success_gap")
+    RULES = ("new_states", "success_gap", "start_success")
 
     def __init__(
         self,
@@ -425,6 +437,7 @@ class AdaptiveResetShare:
         # success_gap: this epoch's [episodes, successes] from the memory and from the start, and their running sums
         self._epoch = {"memory": [0, 0], "start": [0, 0]}
         self._running = {"memory": [0.0, 0.0], "start": [0.0, 0.0]}
+        self.found = False  # start_success: some episode has succeeded
 
     def episode_ended(self, *, from_memory: bool, reached_new: bool, succeeded: bool = False) -> None:
         if not from_memory:
@@ -433,6 +446,7 @@ class AdaptiveResetShare:
         counts = self._epoch["memory" if from_memory else "start"]
         counts[0] += 1
         counts[1] += bool(succeeded)
+        self.found = self.found or bool(succeeded)
 
     def success_rates(self) -> tuple[float | None, float | None]:
         """``(s_m, s_s)``: the running success rates from the memory and from the start (None: no episode yet)."""
@@ -451,7 +465,12 @@ class AdaptiveResetShare:
                 if n or run[0]:
                     run[0], run[1] = (1 - w) * run[0] + w * n, (1 - w) * run[1] + w * wins
             s_m, s_s = self.success_rates()
-            if s_m is not None or s_s is not None:
+            if self.rule == "start_success":
+                if self.found:
+                    self.probability = self.low + (self.high - self.low) * (s_s or 0.0)
+                elif s_m is not None or s_s is not None:
+                    self.probability = self.high
+            elif s_m is not None or s_s is not None:
                 s_m, s_s = s_m or 0.0, s_s or 0.0
                 gap = s_m > s_s
                 self.probability = self.low + (self.high - self.low) * s_s / s_m if gap else self.high
@@ -466,6 +485,7 @@ class AdaptiveResetShare:
             "reached": self._reached,
             "epoch": {k: list(v) for k, v in self._epoch.items()},
             "running": {k: list(v) for k, v in self._running.items()},
+            "found": self.found,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -480,6 +500,7 @@ class AdaptiveResetShare:
         if "epoch" in state:
             self._epoch = {k: [int(a) for a in v] for k, v in state["epoch"].items()}
             self._running = {k: [float(a) for a in v] for k, v in state["running"].items()}
+        self.found = bool(state.get("found", False))
 
 
 class ResetToNovelState(Transform):
