@@ -116,8 +116,9 @@ def plot_runs(
         ax.set_xlabel("frames")
         ax.set_title(metric)
         ax.grid(alpha=0.3)
-        if ax.lines:
-            ax.legend(fontsize=7)
+        if ax.lines:  # with many arms the legend covers part of a panel: let the curves show through it
+            many = len(ax.lines) > 5
+            ax.legend(fontsize=6 if many else 7, framealpha=0.35 if many else 0.8)
     fig.tight_layout()
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
