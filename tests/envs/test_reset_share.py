@@ -1,5 +1,7 @@
 """memory_probability=auto: AdaptiveResetShare inside ResetToNovelState, against hand-computed shares."""
 
+import functools
+
 import pytest
 import torch
 from torchrl.data.tensor_specs import Unbounded
@@ -71,15 +73,19 @@ def test_epochs_without_a_fresh_start_keep_the_share():
         AdaptiveResetShare(initial=0.95)
 
 
+def _epoch(share: AdaptiveResetShare, memory: tuple[int, int], start: tuple[int, int]) -> float:
+    """End one epoch in which ``memory`` and ``start`` (episodes, successes) of each kind ended; the new share."""
+    for from_memory, (n, wins) in ((True, memory), (False, start)):
+        for k in range(n):
+            share.episode_ended(from_memory=from_memory, reached_new=False, succeeded=k < wins)
+    share.epoch_ended()
+    return share.probability
+
+
 def test_the_success_gap_share_trains_from_the_start_while_it_lags_the_memory():
     share = AdaptiveResetShare(rule="success_gap", initial=0.5, low=0.1, high=0.9, smoothing=0.5)
 
-    def epoch(memory: tuple[int, int], start: tuple[int, int]) -> float:  # (episodes, successes) of each kind
-        for from_memory, (n, wins) in ((True, memory), (False, start)):
-            for k in range(n):
-                share.episode_ended(from_memory=from_memory, reached_new=True, succeeded=k < wins)
-        share.epoch_ended()
-        return share.probability
+    epoch = functools.partial(_epoch, share)
 
     assert epoch((0, 0), (0, 0)) == 0.5  # no episode ended: the share stays
     assert epoch((0, 0), (4, 0)) == 0.9  # nothing found yet: explore from the memory
@@ -143,12 +149,7 @@ def test_reset_to_novel_state_tells_the_share_which_episodes_succeeded(by_reward
 def test_the_start_success_share_explores_until_a_success_then_follows_the_starts_rate():
     share = AdaptiveResetShare(rule="start_success", initial=0.5, low=0.1, high=0.9, smoothing=0.5)
 
-    def epoch(memory: tuple[int, int], start: tuple[int, int]) -> float:  # (episodes, successes) of each kind
-        for from_memory, (n, wins) in ((True, memory), (False, start)):
-            for k in range(n):
-                share.episode_ended(from_memory=from_memory, reached_new=False, succeeded=k < wins)
-        share.epoch_ended()
-        return share.probability
+    epoch = functools.partial(_epoch, share)
 
     assert epoch((0, 0), (0, 0)) == 0.5  # no episode ended: the share stays
     assert epoch((4, 0), (4, 0)) == 0.9  # nothing found yet: explore from the memory
