@@ -69,6 +69,10 @@ def test_epochs_without_a_fresh_start_keep_the_share():
     copy = AdaptiveResetShare()
     copy.load_state_dict(share.state_dict())
     assert copy.probability == share.probability
+    old = AdaptiveResetShare()  # a checkpoint from before the success rules: the epoch's fresh-start count alone
+    old.load_state_dict({"probability": 0.7, "ended": 1, "reached": 0})
+    old.epoch_ended()
+    assert old.probability == pytest.approx(0.8 * 0.7 + 0.2)
     with pytest.raises(ValueError, match="low <= initial <= high"):
         AdaptiveResetShare(initial=0.95)
 

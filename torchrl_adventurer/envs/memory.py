@@ -433,15 +433,14 @@ class AdaptiveResetShare:
             float(high),
             float(smoothing),
         )
-        self._ended = self._reached = 0
-        # success_gap: this epoch's [episodes, successes] from the memory and from the start, and their running sums
+        self._reached = 0  # new_states: this epoch's fresh-start episodes that reached new states
+        # this epoch's [episodes, successes] from the memory and from the start, and (success rules) their running sums
         self._epoch = {"memory": [0, 0], "start": [0, 0]}
         self._running = {"memory": [0.0, 0.0], "start": [0.0, 0.0]}
         self.found = False  # start_success: some episode has succeeded
 
     def episode_ended(self, *, from_memory: bool, reached_new: bool, succeeded: bool = False) -> None:
         if not from_memory:
-            self._ended += 1
             self._reached += bool(reached_new)
         counts = self._epoch["memory" if from_memory else "start"]
         counts[0] += 1
@@ -454,8 +453,9 @@ class AdaptiveResetShare:
 
     def epoch_ended(self) -> None:
         if self.rule == "new_states":
-            if self._ended:
-                q = self._reached / self._ended
+            ended = self._epoch["start"][0]
+            if ended:
+                q = self._reached / ended
                 p = (1 - self.smoothing) * self.probability + self.smoothing * (1 - q)
                 self.probability = min(self.high, max(self.low, p))
         else:
@@ -474,14 +474,13 @@ class AdaptiveResetShare:
                 s_m, s_s = s_m or 0.0, s_s or 0.0
                 gap = s_m > s_s
                 self.probability = self.low + (self.high - self.low) * s_s / s_m if gap else self.high
-        self._ended = self._reached = 0
+        self._reached = 0
         self._epoch = {"memory": [0, 0], "start": [0, 0]}
 
     def state_dict(self) -> dict:
         return {
             "rule": self.rule,
             "probability": self.probability,
-            "ended": self._ended,
             "reached": self._reached,
             "epoch": {k: list(v) for k, v in self._epoch.items()},
             "running": {k: list(v) for k, v in self._running.items()},
@@ -492,14 +491,12 @@ class AdaptiveResetShare:
         rule = state.get("rule", "new_states")  # checkpoints from before success_gap hold new_states' state
         if rule != self.rule:
             raise ValueError(f"this share's rule is {self.rule}, the checkpoint's {rule}: set memory_share_rule={rule}")
-        self.probability, self._ended, self._reached = (
-            float(state["probability"]),
-            int(state["ended"]),
-            int(state["reached"]),
-        )
+        self.probability, self._reached = float(state["probability"]), int(state["reached"])
         if "epoch" in state:
             self._epoch = {k: [int(a) for a in v] for k, v in state["epoch"].items()}
             self._running = {k: [float(a) for a in v] for k, v in state["running"].items()}
+        else:  # before success_gap: only the epoch's fresh-start episodes were counted
+            self._epoch = {"memory": [0, 0], "start": [int(state["ended"]), 0]}
         self.found = bool(state.get("found", False))
 
 
