@@ -87,6 +87,13 @@ METHODS = {
         "memory_probability=auto",
         "memory_share_rule=start_success",
     ],
+    # ... or Appendix A's premise until the memory's episodes have learned the goal, then the start's success rate
+    "adventurer_reset_learned": [
+        "novelty=bigan",
+        "resettable=true",
+        "memory_probability=auto",
+        "memory_share_rule=goal_learned",
+    ],
     # one estimator of the BiGAN and RND, their standardised scores averaged
     "ensemble": ["novelty=bigan+rnd"],
     # the paper's method as written: Eq. 5's normaliser (every other arm takes --intrinsic-norm, RND's)

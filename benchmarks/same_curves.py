@@ -92,22 +92,31 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("before", type=Path)
     c.add_argument("after", type=Path)
     c.add_argument("--json", type=Path)
+    c.add_argument(
+        "--new",
+        nargs="*",
+        default=[],
+        metavar="METRIC",
+        help="metrics the after tree adds (a new log, e.g. train/frames_from_memory): listed, not failed",
+    )
     args = p.parse_args(argv)
     if args.cmd == "run":
         run(args.tree.resolve(), args.out.resolve(), args.frames, args.arms)
         return 0
     report = compare(args.before, args.after)
-    bad = {
-        arm: {m: r for m, r in rows.items() if "only_in" in r or not r["same_steps"] or r["max_abs_diff"] > 0}
-        for arm, rows in report.items()
-    }
+    def differs(metric: str, row: dict) -> bool:
+        if "only_in" in row:
+            return not (row["only_in"] == "after" and metric in args.new)
+        return not row["same_steps"] or row["max_abs_diff"] > 0
+
+    bad = {arm: {m: r for m, r in rows.items() if differs(m, r)} for arm, rows in report.items()}
     for arm, rows in report.items():
         print(
             f"{arm}: {len(rows)} metrics, {len(bad[arm])} differ"
             + "".join(f"\n  {m}: {r}" for m, r in bad[arm].items())
         )
     if args.json:
-        args.json.write_text(json.dumps({"metrics": report, "differ": bad}, indent=1) + "\n")
+        args.json.write_text(json.dumps({"metrics": report, "differ": bad, "new": args.new}, indent=1) + "\n")
     return 1 if any(bad.values()) else 0
 
 

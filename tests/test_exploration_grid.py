@@ -21,6 +21,7 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "adventurer_reset_auto": "multiroom / ppo + bigan / resettable, adaptive share of resets",
     "adventurer_reset_success": "multiroom / ppo + bigan / resettable, adaptive share of resets (success gap)",
     "adventurer_reset_start": "multiroom / ppo + bigan / resettable, adaptive share of resets (start success)",
+    "adventurer_reset_learned": "multiroom / ppo + bigan / resettable, adaptive share of resets (goal learned)",
     "ensemble": "multiroom / ppo + bigan+rnd",
     "adventurer_eq5": "multiroom / ppo + bigan (Eq. 5)",
 }

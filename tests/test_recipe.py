@@ -397,6 +397,10 @@ def test_resettable_recipe_starts_episodes_from_memory(env, collector, probabili
         assert max(fractions[1:]) > 0.5  # later epochs: episodes start from the memory
     else:  # memory_probability=0: the memory fills, and no episode starts from it
         assert len(fractions) > 1 and not any(fractions)
+    rows = (out / "csv" / "scalars" / "train" / "frames_from_memory.csv").read_text().splitlines()
+    frames = [float(r.split(",")[1]) for r in rows]
+    assert frames[0] == 0.0 and all(0.0 <= f <= 1.0 for f in frames)  # the share of each batch's steps
+    assert (max(frames[1:]) > 0.0) == bool(probability)
     assert (out / "csv" / "scalars" / "novelty" / "memory_max.csv").is_file()
 
 

@@ -257,6 +257,9 @@ class ExplorationMetrics:
             out["train/gripper_cells"] = float(len(self.gripper_cells))
         if K.RESET_FROM_MEMORY in nxt.keys():
             flags = nxt.get(K.RESET_FROM_MEMORY).reshape(done.shape)
+            # the share of the batch's steps taken in episodes that started from the memory: the premise's
+            # share of the training data, which differs from its share of episodes when their lengths differ
+            out["train/frames_from_memory"] = float(flags.float().mean())
             if done.any():
                 out["train/episodes_from_memory"] = float(flags[done].float().mean())
             mem = nxt.get(K.MEMORY_NOVELTY)[..., -1, :].reshape(-1, 3)  # last step of each env

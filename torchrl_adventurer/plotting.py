@@ -40,9 +40,11 @@ def _label(run_dir: Path) -> str:
         resets = ""
         if c.get("resettable"):
             p = c.get("memory_probability", 1.0)
-            rule = {"success_gap": " (success gap)", "start_success": " (start success)"}.get(
-                c.get("memory_share_rule", "new_states"), ""
-            )
+            rule = {
+                "success_gap": " (success gap)",
+                "start_success": " (start success)",
+                "goal_learned": " (goal learned)",
+            }.get(c.get("memory_share_rule", "new_states"), "")
             resets = " / resettable" + (
                 "" if p == 1.0 else f", adaptive share of resets{rule}" if p == "auto" else f", {p:g} of resets"
             )

@@ -77,11 +77,12 @@ def test_epochs_without_a_fresh_start_keep_the_share():
         AdaptiveResetShare(initial=0.95)
 
 
-def _epoch(share: AdaptiveResetShare, memory: tuple[int, int], start: tuple[int, int]) -> float:
-    """End one epoch in which ``memory`` and ``start`` (episodes, successes) of each kind ended; the new share."""
+def _epoch(share: AdaptiveResetShare, memory: tuple[int, int], start: tuple[int, int], *, goal: bool = True) -> float:
+    """End one epoch in which ``memory`` and ``start`` (episodes, successes) of each kind ended, the successes
+    through the task's goal flag (``goal``) or a positive reward; the new share."""
     for from_memory, (n, wins) in ((True, memory), (False, start)):
         for k in range(n):
-            share.episode_ended(from_memory=from_memory, reached_new=False, succeeded=k < wins)
+            share.episode_ended(from_memory=from_memory, reached_new=False, succeeded=k < wins, goal=goal)
     share.epoch_ended()
     return share.probability
 
@@ -104,7 +105,9 @@ def test_the_success_gap_share_trains_from_the_start_while_it_lags_the_memory():
     assert copy.success_rates() == share.success_rates() and copy.probability == 0.9
     with pytest.raises(ValueError, match="the checkpoint's success_gap: set memory_share_rule=success_gap"):
         AdaptiveResetShare().load_state_dict(share.state_dict())
-    with pytest.raises(ValueError, match="rule must be one of new_states, success_gap, start_success, got 'often'"):
+    with pytest.raises(
+        ValueError, match="rule must be one of new_states, success_gap, start_success, goal_learned, got 'often'"
+    ):
         AdaptiveResetShare(rule="often")
 
 
@@ -131,11 +134,12 @@ class _Outcome(Transform):
 class _Spy(AdaptiveResetShare):
     def __init__(self):
         super().__init__(rule="success_gap")
-        self.outcomes = []
+        self.outcomes, self.goals = [], []
 
-    def episode_ended(self, *, from_memory, reached_new, succeeded=False):
+    def episode_ended(self, *, from_memory, reached_new, succeeded=False, goal=False):
         self.outcomes.append(succeeded)
-        super().episode_ended(from_memory=from_memory, reached_new=reached_new, succeeded=succeeded)
+        self.goals.append(goal)
+        super().episode_ended(from_memory=from_memory, reached_new=reached_new, succeeded=succeeded, goal=goal)
 
 
 @pytest.mark.parametrize("by_reward", [False, True])
@@ -148,6 +152,7 @@ def test_reset_to_novel_state_tells_the_share_which_episodes_succeeded(by_reward
     )
     env.rollout(30, break_when_any_done=False)
     assert share.outcomes == [False, True, False, True, False, True]
+    assert share.goals == [not by_reward] * 6  # a positive reward stands in for the goal flag, and says so
 
 
 def test_the_start_success_share_explores_until_a_success_then_follows_the_starts_rate():
@@ -165,3 +170,55 @@ def test_the_start_success_share_explores_until_a_success_then_follows_the_start
     copy = AdaptiveResetShare(rule="start_success")
     copy.load_state_dict(share.state_dict())
     assert copy.found and copy.probability == share.probability
+
+
+def test_the_goal_learned_share_explores_until_the_memory_learned_the_goal_then_follows_the_starts_rate():
+    share = AdaptiveResetShare(rule="goal_learned", low=0.1, high=0.9, smoothing=0.5)
+
+    epoch = functools.partial(_epoch, share)
+
+    assert share.probability == 1.0  # Appendix A's premise from the first epoch
+    assert epoch((4, 4), (0, 0), goal=False) == 1.0  # rewards without a goal flag (a key) are not the goal
+    # memory sums, w = 0.5: (0.5 * 4 + 0.5 * 4, 0) = (4, 0), then (0.5 * 4 + 0.5 * 4, 0.5 * 1) = (4, 0.5)
+    assert epoch((4, 0), (0, 0)) == 1.0
+    assert epoch((4, 1), (0, 0)) == 1.0 and not share.switched  # one lucky success: s_m 0.125, still exploring
+    # (4, 0.5 * 0.5 + 0.5 * 4) = (4, 2.25): s_m 0.5625 >= 0.5, learned; no start episode yet, s_s none: the floor
+    assert epoch((4, 4), (0, 0)) == pytest.approx(0.1) and share.switched
+    # start sums: (0.5 * 4, 0.5 * 2) = (2, 1), s_s 0.5
+    assert epoch((0, 0), (4, 2)) == pytest.approx(0.1 + 0.8 * 0.5)
+    assert epoch((8, 0), (0, 0)) == pytest.approx(0.1 + 0.8 * 0.5)  # latched: the memory's rate fading moves nothing
+    copy = AdaptiveResetShare(rule="goal_learned")
+    copy.load_state_dict(share.state_dict())
+    assert copy.switched and copy.probability == share.probability
+    old = AdaptiveResetShare(rule="goal_learned")  # a checkpoint's state from before the rule had its switch
+    old.load_state_dict({k: v for k, v in share.state_dict().items() if k != "switched"})
+    assert not old.switched
+    with pytest.raises(ValueError, match="switch_at must lie in"):
+        AdaptiveResetShare(rule="goal_learned", switch_at=0.0)
+    with pytest.raises(ValueError, match="explore must lie in"):
+        AdaptiveResetShare(rule="goal_learned", explore=1.5)
+
+
+def test_the_goal_learned_share_is_appendix_a_on_a_task_without_a_goal_flag():
+    """Where the env has no ``is_success`` (Atari), rewards never switch the rule: every reset after the first epoch
+    starts from the memory, the same episodes, step for step, as ``probability=1``."""
+
+    def rollout(probability):
+        mem = NoveltyMemory(2, epoch_length=10, seed=0)
+        reset = ResetToNovelState(mem, probability=probability, admit_delay=0)
+        env = TransformedEnv(
+            make_single_env("multiroom", max_episode_steps=5),
+            Compose(EnvSnapshot(), _Novelty(True), _Outcome(by_reward=True), reset),
+        )
+        env.set_seed(0)
+        torch.manual_seed(0)  # the rollout's random actions
+        return env.rollout(100, break_when_any_done=False), reset
+
+    share = AdaptiveResetShare(rule="goal_learned")
+    adaptive, reset = rollout(share)
+    fixed, _ = rollout(1.0)
+    flags = adaptive["next", "reset_from_memory"][adaptive["next", "done"]]
+    assert flags[2:].all() and not share.switched and reset.probability == 1.0  # half the episodes earned a reward
+    assert (adaptive["next", "reward"] > 0).any()
+    for key in (("next", "reset_from_memory"), ("next", "pixels"), ("next", "reward"), "action"):
+        assert torch.equal(adaptive[key], fixed[key]), key

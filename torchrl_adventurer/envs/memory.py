@@ -388,13 +388,32 @@ class AdaptiveResetShare:
       Explore from the memory until the goal is found (from either kind of
       start); then train from the env's start, handing episodes back to the
       memory as the start's success rate climbs.
+    * ``rule="goal_learned"`` explores, then trains from the start, the two
+      phases of Go-Explore (Ecoffet et al. 2021), with the switch between
+      them set by what the policy has learned rather than by one lucky
+      episode::
+
+          p <- explore                                 until s_m >= switch_at
+          p <- low + (high - low) * s_s                from then on (latched)
+
+      where ``s_m`` counts only episodes that reached the task's goal flag
+      (``is_success``): on a task without one (Atari) there is no goal to
+      learn, the switch never comes and the share stays at ``explore``
+      (default 1, Appendix A's premise, run for run). On MiniGrid the
+      premise's episodes learn the goal from the memory's states within
+      23k-252k frames, where one early lucky success made ``start_success``
+      drop to its floor before anything was learned.
 
     Keyword Args:
-        rule: ``"new_states"``, ``"success_gap"`` or ``"start_success"``. Default: ``"new_states"``.
-        initial: the share before any epoch. Default: 0.5.
+        rule: ``"new_states"``, ``"success_gap"``, ``"start_success"`` or ``"goal_learned"``.
+            Default: ``"new_states"``.
+        initial: the share before any epoch. Default: 0.5 (``goal_learned``: ``explore``).
         low: the share's lower bound. Default: 0.1.
         high: the share's upper bound. Default: 0.9.
         smoothing: ``w``, the weight of the newest epoch. Default: 0.2.
+        explore: ``goal_learned``'s share before the switch. Default: 1.0.
+        switch_at: ``goal_learned``'s switch: the running goal rate of the
+            memory's episodes. Default: 0.5.
 
     Examples:
         >>> share = AdaptiveResetShare()
@@ -407,26 +426,41 @@ class AdaptiveResetShare:
         >>> gap.episode_ended(from_memory=False, reached_new=False, succeeded=False)
         >>> gap.epoch_ended(); round(gap.probability, 3)  # s_m = 1 > s_s = 0: train from the start
         0.1
+        >>> learned = AdaptiveResetShare(rule="goal_learned")
+        >>> learned.episode_ended(from_memory=True, reached_new=False, succeeded=True, goal=True)
+        >>> learned.epoch_ended(); learned.probability, learned.switched  # s_m = 1 >= 0.5, s_s none yet: 0.1
+        (0.1, True)
     """
 
-    RULES = ("new_states", "success_gap", "start_success")
+    RULES = ("new_states", "success_gap", "start_success", "goal_learned")
 
     def __init__(
         self,
         *,
         rule: str = "new_states",
-        initial: float = 0.5,
+        initial: float | None = None,
         low: float = 0.1,
         high: float = 0.9,
         smoothing: float = 0.2,
+        explore: float = 1.0,
+        switch_at: float = 0.5,
     ):
         if rule not in self.RULES:
             raise ValueError(f"rule must be one of {', '.join(self.RULES)}, got {rule!r}")
-        if not 0.0 <= low <= initial <= high <= 1.0:
+        if not 0.0 <= explore <= 1.0:
+            raise ValueError(f"explore must lie in [0, 1], got {explore}")
+        if not 0.0 < switch_at <= 1.0:
+            raise ValueError(f"switch_at must lie in (0, 1], got {switch_at}")
+        if initial is None:
+            initial = explore if rule == "goal_learned" else 0.5
+        if rule != "goal_learned" and not 0.0 <= low <= initial <= high <= 1.0:
             raise ValueError(f"need 0 <= low <= initial <= high <= 1, got low={low}, initial={initial}, high={high}")
+        if rule == "goal_learned" and not 0.0 <= low <= high <= 1.0:
+            raise ValueError(f"need 0 <= low <= high <= 1, got low={low}, high={high}")
         if not 0.0 < smoothing <= 1.0:
             raise ValueError(f"smoothing must lie in (0, 1], got {smoothing}")
         self.rule = rule
+        self.explore, self.switch_at = float(explore), float(switch_at)
         self.probability, self.low, self.high, self.smoothing = (
             float(initial),
             float(low),
@@ -438,13 +472,21 @@ class AdaptiveResetShare:
         self._epoch = {"memory": [0, 0], "start": [0, 0]}
         self._running = {"memory": [0.0, 0.0], "start": [0.0, 0.0]}
         self.found = False  # start_success: some episode has succeeded
+        self.switched = False  # goal_learned: the memory's episodes have learned the goal
 
-    def episode_ended(self, *, from_memory: bool, reached_new: bool, succeeded: bool = False) -> None:
+    def episode_ended(
+        self, *, from_memory: bool, reached_new: bool, succeeded: bool = False, goal: bool = False
+    ) -> None:
+        """Count one ended episode: where it started, whether it reached a state
+        above the memory's bar, whether it succeeded, and whether that success
+        was the task's goal flag (``goal``; False where the env has none and a
+        positive reward stood in for it)."""
         if not from_memory:
             self._reached += bool(reached_new)
         counts = self._epoch["memory" if from_memory else "start"]
         counts[0] += 1
-        counts[1] += bool(succeeded)
+        # goal_learned counts the goal flag only: a positive reward (Montezuma's key) is not the task's goal
+        counts[1] += bool(succeeded and (goal or self.rule != "goal_learned"))
         self.found = self.found or bool(succeeded)
 
     def success_rates(self) -> tuple[float | None, float | None]:
@@ -465,7 +507,10 @@ class AdaptiveResetShare:
                 if n or run[0]:
                     run[0], run[1] = (1 - w) * run[0] + w * n, (1 - w) * run[1] + w * wins
             s_m, s_s = self.success_rates()
-            if self.rule == "start_success":
+            if self.rule == "goal_learned":
+                self.switched = self.switched or (s_m is not None and s_m >= self.switch_at)
+                self.probability = self.low + (self.high - self.low) * (s_s or 0.0) if self.switched else self.explore
+            elif self.rule == "start_success":
                 if self.found:
                     self.probability = self.low + (self.high - self.low) * (s_s or 0.0)
                 elif s_m is not None or s_s is not None:
@@ -485,6 +530,7 @@ class AdaptiveResetShare:
             "epoch": {k: list(v) for k, v in self._epoch.items()},
             "running": {k: list(v) for k, v in self._running.items()},
             "found": self.found,
+            "switched": self.switched,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -498,6 +544,7 @@ class AdaptiveResetShare:
         else:  # before success_gap: only the epoch's fresh-start episodes were counted
             self._epoch = {"memory": [0, 0], "start": [int(state["ended"]), 0]}
         self.found = bool(state.get("found", False))
+        self.switched = bool(state.get("switched", False))
 
 
 class ResetToNovelState(Transform):
@@ -642,7 +689,8 @@ class ResetToNovelState(Transform):
             bar = self.memory.stats()[0] if self.memory.previous_size else math.inf
             flags = self._flag_buffer(next_tensordict.batch_size).view(-1).tolist()
             success = next_tensordict.get(self.success_key, None)
-            if success is None:  # a task without a goal flag (Atari): any positive extrinsic reward
+            goal = success is not None
+            if not goal:  # a task without a goal flag (Atari): any positive extrinsic reward
                 success = next_tensordict.get(self.reward_key) > 0
             success = success.reshape(n, -1).any(-1).tolist()
             for i, b in enumerate(novelty):
@@ -650,7 +698,7 @@ class ResetToNovelState(Transform):
                 self._succeeded[i] = self._succeeded[i] or success[i]
                 if done[i]:
                     self.share.episode_ended(
-                        from_memory=flags[i], reached_new=self._reached[i], succeeded=self._succeeded[i]
+                        from_memory=flags[i], reached_new=self._reached[i], succeeded=self._succeeded[i], goal=goal
                     )
                     self._reached[i] = self._succeeded[i] = False
         epochs = self.memory.epochs
