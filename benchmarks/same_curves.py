@@ -104,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         run(args.tree.resolve(), args.out.resolve(), args.frames, args.arms)
         return 0
     report = compare(args.before, args.after)
+
     def differs(metric: str, row: dict) -> bool:
         if "only_in" in row:
             return not (row["only_in"] == "after" and metric in args.new)
