@@ -23,6 +23,7 @@ import time
 import torch
 
 from torchrl_adventurer.novelty import NoveltyTrainer, make_estimator
+from torchrl_adventurer.novelty.base import cpu_computes_bfloat16
 
 NAMES = [
     "bigan",
@@ -108,6 +109,8 @@ def main(argv: list[str] | None = None) -> dict:
         "batch": args.batch,
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),  # AVX2, AVX512, ...
+        "cpu_computes_bfloat16": cpu_computes_bfloat16(),  # else the *_bf16 rows are emulated
         "machine": platform.machine(),
         "quick": args.quick,
         "rounds": args.rounds,

@@ -2,6 +2,9 @@
 discounts and weight, the estimator class, a PPO update that moves the
 networks, and one weight sync per iteration that the workers act on."""
 
+import contextlib
+import warnings
+
 import pytest
 import torch
 from test_recipe import SMALL_NETS, TINY
@@ -10,6 +13,7 @@ from test_resume import _catch
 from torchrl_adventurer.config import parse_overrides
 from torchrl_adventurer.models import ImageTrunk
 from torchrl_adventurer.novelty import BiGANNovelty, GAEXNovelty, RNDNovelty, VAENovelty
+from torchrl_adventurer.novelty.base import cpu_computes_bfloat16
 from torchrl_adventurer.trainers import AdventurerTrainer
 from torchrl_adventurer.trainers import adventurer as trainer_module
 
@@ -72,6 +76,37 @@ def test_novelty_joint_step_reaches_the_estimators_trainer(tmp_path, monkeypatch
     assert trainer.joint_step is True and all(opt.state for opt in trainer.optimizers.values())
 
 
+def _emulated_bfloat16_warning():
+    """A bfloat16 run on this machine: the recipe's warning where the CPU emulates bfloat16, none elsewhere."""
+    if cpu_computes_bfloat16() is False:
+        return pytest.warns(UserWarning, match="torch emulates it")
+    return contextlib.nullcontext()
+
+
+@pytest.mark.parametrize("native", [True, False, None])
+def test_a_bfloat16_run_warns_only_on_a_cpu_that_emulates_bfloat16(native, tmp_path, monkeypatch):
+    monkeypatch.setattr(trainer_module, "cpu_computes_bfloat16", lambda: native)
+    cfg = parse_overrides(
+        [*TINY, SMALL_NETS, "env=multiroom", "novelty=bigan", "compute_dtype=bfloat16", f"output_dir={tmp_path}"]
+    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        AdventurerTrainer(cfg).shutdown()
+    emulated = [w for w in caught if "torch emulates it" in str(w.message)]
+    assert len(emulated) == (native is False)  # None: no /proc/cpuinfo to read, nothing said
+
+
+def test_cpu_bfloat16_flags_are_read_from_cpuinfo(tmp_path):
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nflags\t\t: fpu sse avx2 avx512f\n\nprocessor\t: 1\nflags\t\t: fpu avx2\n")
+    assert cpu_computes_bfloat16(info) is False  # AVX-512 without its BF16 extension
+    info.write_text("flags\t\t: fpu avx2 avx512f avx512_bf16\n")
+    assert cpu_computes_bfloat16(info) is True
+    info.write_text("flags\t\t: fpu amx_tile amx_bf16\n")
+    assert cpu_computes_bfloat16(info) is True
+    assert cpu_computes_bfloat16(tmp_path / "missing") is None
+
+
 def test_compute_dtype_reaches_the_trunk_and_the_estimators_trainer(tmp_path, monkeypatch):
     caught: dict[str, list] = {}
     _catch(monkeypatch, trainer_module, "NoveltyTrainer", caught)
@@ -82,7 +117,8 @@ def test_compute_dtype_reaches_the_trunk_and_the_estimators_trainer(tmp_path, mo
         return built[-1]
 
     monkeypatch.setattr(trainer_module, "make_models", spy)
-    _main(trainer_module, tmp_path, "env=multiroom", "novelty=bigan", "compute_dtype=bfloat16", "total_frames=64")
+    with _emulated_bfloat16_warning():
+        _main(trainer_module, tmp_path, "env=multiroom", "novelty=bigan", "compute_dtype=bfloat16", "total_frames=64")
     (trainer,) = caught["NoveltyTrainer"]
     assert trainer.compute_dtype is torch.bfloat16 and all(opt.state for opt in trainer.optimizers.values())
     ((actor, _, _),) = built
@@ -98,7 +134,8 @@ def bfloat16_run_keeps_float32_results(tmp_path, device: str) -> None:
         [*TINY, SMALL_NETS, "env=multiroom", "novelty=bigan", f"device={device}", "compute_dtype=bfloat16"]
         + ["eval_every=0", "total_frames=128", f"output_dir={tmp_path}"]
     )
-    trainer = AdventurerTrainer(cfg)
+    with _emulated_bfloat16_warning() if device == "cpu" else contextlib.nullcontext():
+        trainer = AdventurerTrainer(cfg)
     try:
         batch = next(iter(trainer.collector))
         assert batch["action_log_prob"].dtype == batch["logits"].dtype == torch.float32

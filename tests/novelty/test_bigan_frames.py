@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from torchrl_adventurer.novelty import BiGANNovelty, NoveltyTrainer, make_estimator
+from torchrl_adventurer.novelty.base import cpu_computes_bfloat16
 from torchrl_adventurer.validation import auroc
 
 STEPS, BATCH = 200, 64
@@ -32,6 +33,11 @@ def test_montezuma_trained_bigan_finds_mirrored_and_other_game_novel(atari_frame
     assert auroc(familiar, est.score(atari_frames["other"])) >= 0.9
 
 
+@pytest.mark.skipif(
+    cpu_computes_bfloat16() is False,
+    reason="this CPU emulates bfloat16 (7x float32's time: 3 min for this test); the bfloat16 step itself is "
+    "held to float32's in test_formulas.py on every CPU",
+)
 def test_joint_bfloat16_steps_find_mirrored_and_other_game_novel_too(atari_frames):
     """The fast settings together, NoveltyTrainer(joint_step=True, compute_dtype=bfloat16): D's and E/G's steps
     from one forward pass, under autocast. The same property as the alternating float32 default's, at the same

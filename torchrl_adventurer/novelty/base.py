@@ -24,6 +24,7 @@ import math
 import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -363,6 +364,25 @@ def autocast_dtype(compute_dtype: torch.dtype | None) -> torch.dtype | None:
     if compute_dtype not in (None, torch.float32, torch.bfloat16):
         raise ValueError(f"compute_dtype must be None, torch.float32 or torch.bfloat16, got {compute_dtype}")
     return None if compute_dtype == torch.float32 else compute_dtype
+
+
+#: /proc/cpuinfo flags of CPUs that compute bfloat16 matmuls and convs natively (oneDNN uses them)
+NATIVE_BF16_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+def cpu_computes_bfloat16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool | None:
+    """Whether this CPU computes bfloat16 natively (AVX-512 BF16 or AMX), from
+    ``cpuinfo``'s flags; ``None`` where that file does not exist (not Linux).
+    Without them torch emulates bfloat16: a BiGAN step on 84 x 84 frames at
+    batch 64 took 7x as long as in float32 on an AVX2 CPU, where one with
+    AVX-512 BF16 ran it 1.14x faster (Performance page, "bfloat16 compute on
+    the CPU")."""
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return None
+    flags = {f for line in text.splitlines() if line.startswith("flags") for f in line.split(":", 1)[-1].split()}
+    return any(f in flags for f in NATIVE_BF16_FLAGS)
 
 
 class NoveltyTrainer:

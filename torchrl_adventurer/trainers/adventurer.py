@@ -22,6 +22,7 @@ import functools
 import json
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import torch
@@ -39,6 +40,7 @@ from ..envs.factory import make_env, make_single_env
 from ..metrics import ExplorationMetrics, Familiarity, ProgressPostfix, advantage_logs, intrinsic_logs
 from ..models import make_models, observation_norms
 from ..novelty import InverseDynamicsEmbedding, InverseDynamicsLoss, NoveltyTrainer
+from ..novelty.base import cpu_computes_bfloat16
 from ..objectives import DualGAE
 from ..plotting import plot_config_pictures
 from .evaluation import evaluate_policy
@@ -99,6 +101,13 @@ class AdventurerTrainer:
         spec_env = make_env(cfg.env, seed=cfg.seed, **env_kwargs)
         image_key = task.obs_key if task.image else None
         compute_dtype = getattr(torch, cfg.compute_dtype)  # torch.float32 or torch.bfloat16
+        if compute_dtype == torch.bfloat16 and cfg.device == "cpu" and cpu_computes_bfloat16() is False:
+            warnings.warn(
+                "compute_dtype=bfloat16 on a CPU without native bfloat16 (no avx512_bf16 or amx_bf16 in "
+                "/proc/cpuinfo): torch emulates it, and a BiGAN step on frames took 7x as long as in float32 on "
+                "such a CPU; set compute_dtype=float32",
+                stacklevel=2,
+            )
         models = make_models(
             spec_env.observation_spec,
             spec_env.action_spec,
