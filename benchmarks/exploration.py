@@ -111,6 +111,7 @@ ARM_KEYS = frozenset(
         "memory_size",
         "memory_weighting",
         "memory_probability",
+        "memory_share_rule",
         "episodic",
         "episodic_ridge",
         "episodic_embedding",
