@@ -163,6 +163,9 @@ def _profile_table(res: dict) -> str:
         for arm in arms:
             r = res["arms"][arm]
             sec = r["batch_s"] - sum(r["phases"].values()) if phase == "other" else r["phases"].get(phase)
+            if phase == "other" and sec is not None and sec < 0:  # novelty_concurrent: ppo and estimator overlap
+                cells.append(f"{sec:.3f} s (phases overlap)")
+                continue
             cells.append("-" if sec is None else f"{sec:.3f} s ({sec / r['batch_s']:.0%})")
         if any(c != "-" for c in cells):
             lines.append(f"| {phase} | " + " | ".join(cells) + " |")
@@ -283,13 +286,23 @@ def _child(spec: dict) -> None:
     print("RESULT " + json.dumps(res))
 
 
-#: recipe keys every recipe run of this invocation gets (``--device``, ``--set``)
+#: recipe keys every recipe run of this invocation gets (``--device``, ``--set``), and those only the runs with an
+#: estimator get (``--bonus-set``: keys such as novelty_concurrent that plain PPO refuses)
 EXTRA: list[str] = []
+BONUS_EXTRA: list[str] = []
+
+
+def _has_estimator(spec: dict) -> bool:
+    if spec["kind"] == "recipe":
+        return spec["novelty"] != "none"
+    return "novelty=none" not in spec.get("overrides", [])
 
 
 def run(spec: dict) -> dict:
-    if spec["kind"] in ("recipe", "phases") and EXTRA:
-        spec = {**spec, "extra": list(EXTRA)}
+    if spec["kind"] in ("recipe", "phases"):
+        extra = [*EXTRA, *(BONUS_EXTRA if _has_estimator(spec) else [])]
+        if extra:
+            spec = {**spec, "extra": extra}
     proc = subprocess.run(
         [sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True, cwd=ROOT
     )
@@ -320,21 +333,33 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--rounds", type=int, default=2, help="--collectors: alternating rounds")
     p.add_argument("--device", default=None, help="the recipe runs' device (cpu, cuda): the learner's, envs on CPU")
     p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="recipe keys for every recipe run")
+    p.add_argument(
+        "--bonus-set", nargs="+", default=[], metavar="KEY=VALUE", help="recipe keys for the runs with an estimator"
+    )
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
         _child(json.loads(args.child))
         return {}
     EXTRA[:] = [*([f"device={args.device}"] if args.device else []), *args.set]
-    if EXTRA:  # a bad key fails here, before any run starts
+    BONUS_EXTRA[:] = args.bonus_set
+    if EXTRA or BONUS_EXTRA:  # a bad key fails here, before any run starts
         from torchrl_adventurer.config import parse_overrides
 
         parse_overrides(list(EXTRA))
+        parse_overrides(["novelty=rnd", *EXTRA, *BONUS_EXTRA])
     if args.profile:
         steps, envs = (32, 4) if args.quick else (128, 16)
         batches = args.batches or (2 if args.quick else 6)
         res = {
-            "settings": {"env": args.env, "num_envs": envs, "rollout_steps": steps, "batches": batches, "set": EXTRA},
+            "settings": {
+                "env": args.env,
+                "num_envs": envs,
+                "rollout_steps": steps,
+                "batches": batches,
+                "set": EXTRA,
+                "bonus_set": BONUS_EXTRA,
+            },
             "command": "python benchmarks/pipeline.py " + " ".join(argv if argv is not None else sys.argv[1:]),
             "arms": {
                 name: run(
@@ -381,6 +406,7 @@ def main(argv: list[str] | None = None) -> dict:
             "num_envs": envs,
             "ppo": "4 epochs x 4 minibatches",
             "set": EXTRA,
+            "bonus_set": BONUS_EXTRA,
         }
     }
     res["env_only"] = run({"kind": "env_only", "num_envs": envs, "batches": batches, "steps": steps, "env": args.env})

@@ -48,6 +48,11 @@ VALIDATE_CASES = [
         r"resettable=true needs a novelty estimator \(novelty=none",
     ),
     (
+        "concurrent_without_novelty",
+        ["novelty=none", "novelty_concurrent=true"],
+        r"novelty_concurrent=true runs the estimator's update beside PPO's: set novelty=",
+    ),
+    (
         "memory_probability",
         ["memory_probability=0.5"],
         r"memory_probability is a resettable=true key: set resettable=true",

@@ -246,3 +246,64 @@ def test_async_collection_runs_at_most_one_update_behind(tmp_path, monkeypatch):
     for (now, before), _ in seen[1:]:
         assert before[0] and (now | before).all()  # starts one update behind, never further
     assert any(not now.all() for (now, _), _ in seen[1:])  # and the lag is real: not every step is the learner's
+
+
+class _Inline:
+    """An executor that runs what it is given at once, in the calling thread (the update before PPO's, in turn)."""
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        done = Future()
+        done.set_result(fn(*args))
+        return done
+
+    def shutdown(self, wait=True):
+        pass
+
+
+def test_the_estimators_update_beside_ppo_computes_what_it_computes_in_turn(tmp_path):
+    """novelty_concurrent=true: the estimator's update in a thread beside the PPO update logs, and leaves the
+    estimator and the policy, exactly as the same update run in turn, and draws nothing from torch's global
+    generator (which PPO's minibatches draw from meanwhile)."""
+
+    def run(name, executor=None):
+        cfg = parse_overrides(
+            [*TINY, SMALL_NETS, "env=multiroom", "novelty=bigan", "novelty_concurrent=true", "total_frames=192"]
+            + ["eval_every=0", "seed=3", f"output_dir={tmp_path / name}"]
+        )
+        trainer = AdventurerTrainer(cfg)
+        if executor is not None:
+            trainer._beside_ppo.shutdown()
+            trainer._beside_ppo = executor
+        try:
+            trainer.train()
+        finally:
+            trainer.shutdown()
+        return trainer
+
+    threaded, in_turn = run("threaded"), run("in_turn", _Inline())
+    for a, b in ((threaded.novelty.estimator, in_turn.novelty.estimator), (threaded.actor, in_turn.actor)):
+        assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    logged = {}
+    for name in ("threaded", "in_turn"):
+        root = tmp_path / name / "csv" / "scalars"
+        logged[name] = {
+            str(f.relative_to(root)): f.read_text() for f in sorted(root.rglob("*.csv")) if f.parent.name != "time"
+        }
+    assert logged["threaded"] == logged["in_turn"] and "novelty/loss_discriminator.csv" in logged["threaded"]
+    trainer = AdventurerTrainer(  # a fresh batch: the estimator's update alone leaves the global generator as it was
+        parse_overrides(
+            [*TINY, SMALL_NETS, "env=multiroom", "novelty=bigan", "novelty_concurrent=true"]
+            + ["eval_every=0", f"output_dir={tmp_path / 'draws'}"]
+        )
+    )
+    try:
+        batch = trainer.novelty(next(iter(trainer.collector)))
+        before = torch.get_rng_state()
+        logs, seconds = trainer._estimator_update(batch)
+        assert torch.equal(torch.get_rng_state(), before) and logs["steps"] > 0 and seconds > 0
+    finally:
+        trainer.shutdown()
+    with pytest.raises(ValueError, match="novelty_concurrent=true runs the estimator's update beside PPO's"):
+        parse_overrides(["novelty=none", "novelty_concurrent=true"])

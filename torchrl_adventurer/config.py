@@ -45,6 +45,7 @@ GROUPS = {
         "novelty_lr",
         "novelty_max_failures",
         "novelty_joint_step",
+        "novelty_concurrent",
         "obs_norm_warmup",
         "episodic",
         "episodic_ridge",
@@ -202,6 +203,11 @@ class PPOConfig:
     forward pass, then steps them all (simultaneous steps; the BiGAN's D and
     E/G share one pass of E, G and D); false: alternating steps, D first, each
     group's losses recomputed (``NoveltyTrainer``), what the grids ran"""
+    novelty_concurrent: bool = False
+    """true: the estimator's update runs in a thread beside the PPO update (they read the same batch and
+    share no state), so on two cores one does not wait for the other; its random draws come from its own
+    generator (seeded from ``seed``, checkpointed), so a run repeats, but not the draws of a run with
+    false. Run it with ``OMP_NUM_THREADS=1`` (each thread on one core)"""
     obs_norm_warmup: int = 6400
     """random-agent steps per env that fill the estimator's input normaliser
     before the first scored batch (RND / CleanRL: 50 x 128); not counted in
@@ -377,6 +383,10 @@ class PPOConfig:
             errs.append("policy=random trains nothing: set novelty=none (and resettable=false)")
         if self.resettable and self.novelty == "none":
             errs.append("resettable=true needs a novelty estimator (novelty=none has no novelty to rank states by)")
+        if self.novelty_concurrent and self.novelty == "none":
+            errs.append(
+                "novelty_concurrent=true runs the estimator's update beside PPO's: set novelty=... (none has none)"
+            )
         if not self.resettable and self.memory_probability != 1.0:
             errs.append("memory_probability is a resettable=true key: set resettable=true")
         if self.memory_share_rule != "new_states" and self.memory_probability != "auto":

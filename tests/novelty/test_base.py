@@ -262,3 +262,31 @@ def test_nonfinite_novelty_is_replaced_before_the_normaliser():
     assert batch["next", "novelty"].flatten().tolist() == [1.0, 2.0, 3.0, 2.0]
     assert torch.isfinite(IntrinsicRewardNorm()(batch)["next", "intrinsic_reward"]).all()
     assert replace_nonfinite_novelty(batch) == 0
+
+
+@pytest.mark.parametrize(
+    "name, shape", [("bigan", (8,)), ("gaex", (8,)), ("vae", (8,)), ("bigan+rnd", (8,)), ("bigan", (1, 36, 36))]
+)
+def test_a_trainer_with_its_own_generator_draws_nothing_from_the_global_one(name, shape):
+    """NoveltyTrainer(generator=g): the update's subsets and minibatches and the losses' noise (BiGAN's and GAEX's
+    z, GAEX's reference noise, the VAE's reparameterisation) come from g, so an update that runs beside other work
+    (novelty_concurrent) repeats: two trainers from one initialisation and one generator seed end equal, and the
+    global generator is where it was. Its state is in the trainer's state_dict."""
+    data = torch.rand(96, *shape)
+
+    def fitted():
+        torch.manual_seed(3)
+        est = make_estimator(name, shape)
+        trainer = NoveltyTrainer(est, generator=torch.Generator().manual_seed(11))
+        before = torch.get_rng_state()
+        logs = trainer.update(data, epochs=2, minibatches=2)
+        assert torch.equal(torch.get_rng_state(), before), "the update drew from torch's global generator"
+        return est, trainer, logs
+
+    (a, trainer, logs_a), (b, _, logs_b) = fitted(), fitted()
+    assert logs_a == logs_b and logs_a["steps"] == 4.0
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    state = trainer.state_dict()
+    drawn = torch.rand(3, generator=trainer.generator)
+    trainer.load_state_dict(state)  # a resume draws what the run would have drawn next
+    assert torch.equal(torch.rand(3, generator=trainer.generator), drawn)

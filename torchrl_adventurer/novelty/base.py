@@ -268,6 +268,28 @@ class NoveltyEstimator(nn.Module):
         norm = self.obs_norm if normalize else None
         return prepare_observations(obs, self.observation_shape, owner=type(self).__name__, norm=norm)
 
+    #: the generator a loss draws its noise from (BiGAN's and GAEX's z, GAEX's reference noise); None: torch's
+    #: global one. :meth:`drawing_from` sets it for the duration of a training step.
+    _rng: torch.Generator | None = None
+
+    @contextmanager
+    def drawing_from(self, generator: torch.Generator | None) -> Iterator[None]:
+        """Losses computed inside draw their random numbers from ``generator``
+        (here and in member estimators, an ensemble's), not from torch's global
+        one: a trainer whose update runs beside other work drawing from the
+        global generator stays reproducible. ``None`` changes nothing."""
+        if generator is None:
+            yield
+            return
+        owners = [m for m in self.modules() if isinstance(m, NoveltyEstimator)]
+        for m in owners:
+            m._rng = generator
+        try:
+            yield
+        finally:
+            for m in owners:
+                del m._rng  # back to the class default, None (nothing unpicklable stays on the instance)
+
     @contextmanager
     def scoring(self) -> Iterator[None]:
         """Eval mode while scoring: no spectral-norm power iteration, no dropout,
@@ -424,6 +446,13 @@ class NoveltyTrainer:
             1.14x faster at batch 64 and about 1.4x at 128. Scoring is not
             affected (:meth:`NoveltyEstimator.score` runs in float32).
             Default: None, float32.
+        generator: every random draw of the training (the subsets and
+            minibatches :meth:`update` picks, the losses' noise through
+            :meth:`NoveltyEstimator.drawing_from`) comes from it, so an
+            update that runs beside other work (``novelty_concurrent``, in a
+            thread beside the PPO update) draws the same numbers whatever
+            that work draws; its state is in :meth:`state_dict`. Default:
+            None, torch's global generator.
 
     A non-finite loss or gradient is never stepped on. :meth:`update` then
     rolls the estimator and the optimisers back to where they were before the
@@ -446,6 +475,7 @@ class NoveltyTrainer:
         max_consecutive_failures: int = 10,
         joint_step: bool = False,
         compute_dtype: torch.dtype | None = None,
+        generator: torch.Generator | None = None,
     ):
         if not isinstance(estimator, NoveltyEstimator):
             raise TypeError(f"NoveltyTrainer needs a NoveltyEstimator, got {type(estimator).__name__}")
@@ -453,6 +483,7 @@ class NoveltyTrainer:
             raise ValueError(f"max_consecutive_failures must be positive, got {max_consecutive_failures}")
         self.max_consecutive_failures = max_consecutive_failures
         self.compute_dtype = autocast_dtype(compute_dtype)
+        self.generator = generator
         #: batches :meth:`update` skipped (non-finite loss or gradient), in all and in a row
         self.skipped_updates, self.consecutive_failures = 0, 0
         if batch_size is not None and batch_size <= 0:
@@ -520,7 +551,7 @@ class NoveltyTrainer:
         est.check_obs(obs)
         obs = obs.reshape(-1, *est.observation_shape)
         if self.batch_size is not None and obs.shape[0] > self.batch_size:
-            idx = torch.randperm(obs.shape[0], device=obs.device)[: self.batch_size]
+            idx = torch.randperm(obs.shape[0], device=obs.device, generator=self.generator)[: self.batch_size]
             obs = obs[idx]
         was_training = est.training
         est.train()
@@ -531,10 +562,11 @@ class NoveltyTrainer:
         dtype = self.compute_dtype
 
         def loss(terms):  # the loss terms, computed in the trainer's compute dtype, returned in float32
-            if dtype is None:
-                return est.loss(obs, terms=terms)
-            with torch.autocast(obs.device.type, dtype=dtype):
-                return est.loss(obs, terms=terms).float()
+            with est.drawing_from(self.generator):
+                if dtype is None:
+                    return est.loss(obs, terms=terms)
+                with torch.autocast(obs.device.type, dtype=dtype):
+                    return est.loss(obs, terms=terms).float()
 
         try:
             if self.joint_step:  # one forward pass; every gradient from it, then every step
@@ -620,6 +652,7 @@ class NoveltyTrainer:
         if self.update_normalizer:
             est.update_normalizer(states)
         k = max(1, int(round(n * fraction)))
+        generator = self.generator if generator is None else generator
         size = batch_size if batch_size is not None else max(1, -(-k // minibatches))
         subsets = [torch.randperm(n, generator=generator)[:k] for _ in range(epochs)]
         probe = states[subsets[0][:256]]  # states the update trains on
@@ -664,11 +697,19 @@ class NoveltyTrainer:
         return history
 
     def state_dict(self) -> dict:
-        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
+        state = {name: opt.state_dict() for name, opt in self.optimizers.items()}
+        if self.generator is not None:  # where its draws stand, for a resume that draws the same next
+            state[_GENERATOR_STATE] = self.generator.get_state()  # (a BiGAN's E/G group is called "generator")
+        return state
 
     def load_state_dict(self, state: dict) -> None:
+        if self.generator is not None and _GENERATOR_STATE in state:
+            self.generator.set_state(state[_GENERATOR_STATE])
         for name, opt in self.optimizers.items():
             opt.load_state_dict(state[name])
+
+
+_GENERATOR_STATE = "_generator_state"  # NoveltyTrainer.state_dict's key of its generator's state
 
 
 def familiarity_drop(before: torch.Tensor, after: torch.Tensor) -> float:

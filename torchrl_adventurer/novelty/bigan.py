@@ -204,7 +204,7 @@ class BiGANNovelty(NoveltyEstimator):
     def _loss(self, x: torch.Tensor, terms: set[str]) -> TensorDict:
         out: dict[str, torch.Tensor] = {}
         z_real = self.encoder(x)
-        z_fake = torch.randn(x.shape[0], self.latent_dim, device=x.device)
+        z_fake = torch.randn(x.shape[0], self.latent_dim, device=x.device, generator=self._rng)
         x_fake = self.generator(z_fake)
         d_real = self.discriminate(x, z_real)
         d_fake = self.discriminate(x_fake, z_fake)

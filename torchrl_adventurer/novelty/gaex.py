@@ -114,15 +114,19 @@ class GAEXNovelty(NoveltyEstimator):
         per state, ``std`` a scalar over the whole batch, ``eps ~ N(0, I)``."""
         low, high = self.reference_noise
         u = torch.empty(x.shape[0], *([1] * (x.ndim - 1)), device=x.device)
-        u.uniform_(math.log(low), math.log(high)).exp_()
-        return x + u * x.std(unbiased=False) * torch.randn_like(x)
+        u.uniform_(math.log(low), math.log(high), generator=self._rng).exp_()
+        if self._rng is None:
+            eps = torch.randn_like(x)
+        else:
+            eps = torch.randn(x.shape, generator=self._rng, dtype=x.dtype, device=x.device)
+        return x + u * x.std(unbiased=False) * eps
 
     def _loss(self, x: torch.Tensor, terms: set[str]) -> TensorDict:
         out = {}
         if "loss_reference" in terms:
             out["loss_reference"] = F.softplus(self._logit(self.reference_states(x))).mean()
         if terms & {"loss_discriminator", "loss_generator"}:
-            fake = self.generator(torch.randn(x.shape[0], self.latent_dim, device=x.device))
+            fake = self.generator(torch.randn(x.shape[0], self.latent_dim, device=x.device, generator=self._rng))
             d_fake = self._logit(fake)
             if "loss_discriminator" in terms:
                 out["loss_discriminator"] = F.softplus(-self._logit(x)).mean() + F.softplus(d_fake).mean()

@@ -23,6 +23,7 @@ import json
 import sys
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
@@ -49,6 +50,9 @@ from .ppo import minibatch_update, ppo_update
 from .timing import PhaseTimer
 
 __all__ = ["AdventurerTrainer", "code_version", "main", "record_start", "train"]
+
+#: novelty_concurrent: the estimator's own generator is seeded with ``seed`` plus this (apart from the envs' seeds)
+ESTIMATOR_SEED_OFFSET = 77_000
 
 
 class AdventurerTrainer:
@@ -162,6 +166,8 @@ class AdventurerTrainer:
             shifted=True,
         )
         self.optim = torch.optim.Adam(self.loss_fn.parameters(), lr=cfg.lr, eps=1e-5)
+        # novelty_concurrent: the estimator's update in a thread beside PPO's, drawing from a generator of its own
+        self._beside_ppo = ThreadPoolExecutor(1, "estimator-update") if cfg.novelty_concurrent else None
         self.estimator_trainer = (
             NoveltyTrainer(
                 novelty.estimator,
@@ -169,6 +175,11 @@ class AdventurerTrainer:
                 max_consecutive_failures=cfg.novelty_max_failures,
                 joint_step=cfg.novelty_joint_step,
                 compute_dtype=compute_dtype,
+                generator=(
+                    torch.Generator(cfg.device).manual_seed(cfg.seed + ESTIMATOR_SEED_OFFSET)
+                    if cfg.novelty_concurrent
+                    else None
+                ),
             )
             if novelty
             else None
@@ -282,6 +293,9 @@ class AdventurerTrainer:
             batch["next", K.INTRINSIC_REWARD] = torch.zeros_like(batch["next", K.REWARD])
         with timer("gae"):
             logs.update(advantage_logs(self.gae(batch), self.beta))
+        # novelty_concurrent: the estimator's update starts now, beside PPO's; they share no state (PPO reads the
+        # batch's rewards and the policy, the update a copy of the visited states and the estimator)
+        beside = self._beside_ppo.submit(self._estimator_update, batch) if novelty and self._beside_ppo else None
         with timer("ppo"):
             ppo = ppo_update(
                 self.loss_fn,
@@ -295,23 +309,28 @@ class AdventurerTrainer:
             for norm in self.obs_norms:  # after the update: the batch was collected and trained on with the old ones
                 norm.update(batch.get(K.OBSERVATION))
         if novelty:  # estimator update on the visited states (Algorithm 1, lines 11-17)
-            with timer("estimator"):
-                states = novelty.visited_states(batch)
-                est_logs = self.estimator_trainer.update(
-                    states,
-                    fraction=cfg.novelty_fraction,
-                    epochs=cfg.novelty_epochs,
-                    minibatches=cfg.novelty_minibatches,
-                )
-                self.familiarity.trained(self.estimator_trainer.trained_scores)
-                est_logs.update(novelty.estimator.diagnostics(states[:512]))
-                logs.update({f"novelty/{k}": v for k, v in est_logs.items()})
+            est_logs, seconds = beside.result() if beside is not None else self._estimator_update(batch)
+            timer.add("estimator", seconds)  # beside PPO: the update's own time, not the wait for it
+            logs.update({f"novelty/{k}": v for k, v in est_logs.items()})
         if self.embedding is not None:
             with timer("embedding"):
                 logs.update({f"episodic/{k}": v for k, v in self._embedding_update(batch).items()})
         with timer("sync"):
             self.collector.update_policy_weights_()
         return logs
+
+    def _estimator_update(self, batch: TensorDictBase) -> tuple[dict[str, float], float]:
+        """The estimator's update on the batch's visited states, and its diagnostics: their logs and its seconds."""
+        start, cfg, novelty = time.perf_counter(), self.cfg, self.novelty
+        states = novelty.visited_states(batch)
+        if self._beside_ppo is not None:  # PPO reads the batch meanwhile: train on a copy of its states
+            states = states.clone()
+        logs = self.estimator_trainer.update(
+            states, fraction=cfg.novelty_fraction, epochs=cfg.novelty_epochs, minibatches=cfg.novelty_minibatches
+        )
+        self.familiarity.trained(self.estimator_trainer.trained_scores)
+        logs.update(novelty.estimator.diagnostics(states[:512]))
+        return logs, time.perf_counter() - start
 
     def _embedding_update(self, batch: TensorDictBase) -> dict[str, float]:
         """One pass of E3B's inverse-dynamics loss over the batch's transitions, in
@@ -386,7 +405,9 @@ class AdventurerTrainer:
         return self.out
 
     def shutdown(self) -> None:
-        """Stop the collector (its worker processes, a Ray instance it started)."""
+        """Stop the collector (its worker processes, a Ray instance it started) and the estimator's update thread."""
+        if self._beside_ppo is not None:
+            self._beside_ppo.shutdown(wait=True)
         self.collector.shutdown()
 
 
