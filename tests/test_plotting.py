@@ -134,6 +134,17 @@ def test_seeds_of_an_arm_share_one_curve_their_mean(tmp_path, saved_figures):
     assert len(colours) == 2 * 2 + 1 and len(set(colours)) == 2 and len(dict(colours)) == 2
 
 
+def test_more_than_ten_arms_still_get_a_colour_each(tmp_path, saved_figures):
+    """matplotlib's colour cycle has 10 colours: the 11th arm of a grid would take the first arm's."""
+    frames = [1000, 2000]
+    runs = [_fake_run(tmp_path / f"arm{i}", frames, [1.0, 2.0], env=f"task{i:02d}") for i in range(12)]
+    plot_runs(runs, tmp_path / "many.png", metrics=("train/binned_cells",), points=2)
+    lines = saved_figures[0][0].axes[0].get_lines()
+    from matplotlib.colors import to_rgba
+
+    assert len(lines) == 12 and len({to_rgba(line.get_color()) for line in lines}) == 12  # "C10" is "C0"
+
+
 def test_aggregate_at_a_budget_leaves_out_runs_short_of_it(tmp_path):
     mod = _exploration()
     long = [1024 * i for i in range(1, 5)]

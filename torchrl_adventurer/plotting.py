@@ -102,7 +102,9 @@ def plot_runs(
     fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 3.6 * rows), squeeze=False)
     for ax in axes.flat[len(metrics) :]:
         ax.set_visible(False)
-    colours = {label: f"C{i}" for i, label in enumerate(sorted(groups))}  # one colour per arm in every panel
+    # one colour per arm in every panel: matplotlib's 10-colour cycle, or tab20's 20 once more arms would repeat one
+    palette = [f"C{i}" for i in range(10)] if len(groups) <= 10 else list(plt.get_cmap("tab20").colors)
+    colours = {label: palette[i % len(palette)] for i, label in enumerate(sorted(groups))}
     for ax, metric in zip(axes.flat, metrics):
         for label, dirs in sorted(groups.items()):
             curves = [c for c in (read_scalar(d, metric, max_frames) for d in dirs) if len(c)]
