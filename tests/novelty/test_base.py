@@ -290,3 +290,13 @@ def test_a_trainer_with_its_own_generator_draws_nothing_from_the_global_one(name
     drawn = torch.rand(3, generator=trainer.generator)
     trainer.load_state_dict(state)  # a resume draws what the run would have drawn next
     assert torch.equal(torch.rand(3, generator=trainer.generator), drawn)
+
+
+def test_drawing_from_nests_and_leaves_nothing_on_the_estimator():
+    est = make_estimator("bigan+rnd", (8,))
+    outer, inner = torch.Generator().manual_seed(1), torch.Generator().manual_seed(2)
+    with est.drawing_from(outer):
+        with est.drawing_from(inner):
+            assert all(m._rng is inner for m in est.modules() if isinstance(m, NoveltyEstimator))
+        assert all(m._rng is outer for m in est.modules() if isinstance(m, NoveltyEstimator))
+    assert all(m._rng is None and "_rng" not in m.__dict__ for m in est.modules() if isinstance(m, NoveltyEstimator))

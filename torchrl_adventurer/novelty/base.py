@@ -282,13 +282,17 @@ class NoveltyEstimator(nn.Module):
             yield
             return
         owners = [m for m in self.modules() if isinstance(m, NoveltyEstimator)]
+        before = [m.__dict__.get("_rng", _UNSET) for m in owners]  # a nested call puts back what the outer one set
         for m in owners:
             m._rng = generator
         try:
             yield
         finally:
-            for m in owners:
-                del m._rng  # back to the class default, None (nothing unpicklable stays on the instance)
+            for m, old in zip(owners, before):
+                if old is _UNSET:
+                    del m._rng  # back to the class default, None (nothing unpicklable stays on the instance)
+                else:
+                    m._rng = old
 
     @contextmanager
     def scoring(self) -> Iterator[None]:
@@ -709,6 +713,7 @@ class NoveltyTrainer:
             opt.load_state_dict(state[name])
 
 
+_UNSET = object()  # NoveltyEstimator.drawing_from: an estimator without a generator of its own before the call
 _GENERATOR_STATE = "_generator_state"  # NoveltyTrainer.state_dict's key of its generator's state
 
 
