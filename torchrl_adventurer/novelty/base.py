@@ -294,6 +294,12 @@ class NoveltyEstimator(nn.Module):
                 else:
                     m._rng = old
 
+    def randn_like(self, x: torch.Tensor) -> torch.Tensor:
+        """``torch.randn_like(x)``, from :meth:`drawing_from`'s generator when one is set."""
+        if self._rng is None:
+            return torch.randn_like(x)
+        return torch.randn(x.shape, generator=self._rng, dtype=x.dtype, device=x.device)
+
     @contextmanager
     def scoring(self) -> Iterator[None]:
         """Eval mode while scoring: no spectral-norm power iteration, no dropout,
@@ -566,28 +572,28 @@ class NoveltyTrainer:
         dtype = self.compute_dtype
 
         def loss(terms):  # the loss terms, computed in the trainer's compute dtype, returned in float32
-            with est.drawing_from(self.generator):
-                if dtype is None:
-                    return est.loss(obs, terms=terms)
-                with torch.autocast(obs.device.type, dtype=dtype):
-                    return est.loss(obs, terms=terms).float()
+            if dtype is None:
+                return est.loss(obs, terms=terms)
+            with torch.autocast(obs.device.type, dtype=dtype):
+                return est.loss(obs, terms=terms).float()
 
-        try:
-            if self.joint_step:  # one forward pass; every gradient from it, then every step
-                losses = loss(dict.fromkeys(k for _, (_, keys) in groups for k in keys))
-                for i, (name, (params, keys)) in enumerate(groups):
-                    self._backward(name, params, keys, losses, logs, retain_graph=i < len(groups) - 1)
-                logs.update({k: float(v.detach()) for k, v in losses.items()})
-                for name, _ in groups:
-                    self.optimizers[name].step()
-            else:  # each group's terms with the weights the previous group's step left
-                for name, (params, keys) in groups:
-                    losses = loss(keys)
-                    self._backward(name, params, keys, losses, logs, retain_graph=False)
+        with est.drawing_from(self.generator):  # the losses' noise, from the trainer's generator when it has one
+            try:
+                if self.joint_step:  # one forward pass; every gradient from it, then every step
+                    losses = loss(dict.fromkeys(k for _, (_, keys) in groups for k in keys))
+                    for i, (name, (params, keys)) in enumerate(groups):
+                        self._backward(name, params, keys, losses, logs, retain_graph=i < len(groups) - 1)
                     logs.update({k: float(v.detach()) for k, v in losses.items()})
-                    self.optimizers[name].step()
-        finally:
-            est.train(was_training)
+                    for name, _ in groups:
+                        self.optimizers[name].step()
+                else:  # each group's terms with the weights the previous group's step left
+                    for name, (params, keys) in groups:
+                        losses = loss(keys)
+                        self._backward(name, params, keys, losses, logs, retain_graph=False)
+                        logs.update({k: float(v.detach()) for k, v in losses.items()})
+                        self.optimizers[name].step()
+            finally:
+                est.train(was_training)
         est.on_train_step()
         return logs
 

@@ -115,11 +115,7 @@ class GAEXNovelty(NoveltyEstimator):
         low, high = self.reference_noise
         u = torch.empty(x.shape[0], *([1] * (x.ndim - 1)), device=x.device)
         u.uniform_(math.log(low), math.log(high), generator=self._rng).exp_()
-        if self._rng is None:
-            eps = torch.randn_like(x)
-        else:
-            eps = torch.randn(x.shape, generator=self._rng, dtype=x.dtype, device=x.device)
-        return x + u * x.std(unbiased=False) * eps
+        return x + u * x.std(unbiased=False) * self.randn_like(x)
 
     def _loss(self, x: torch.Tensor, terms: set[str]) -> TensorDict:
         out = {}

@@ -87,12 +87,7 @@ class VAENovelty(NoveltyEstimator):
 
     def _loss(self, x: torch.Tensor, terms: set[str]) -> TensorDict:
         mu, logvar = self._posterior(x)
-        eps = (
-            torch.randn_like(mu)
-            if self._rng is None
-            else torch.randn(mu.shape, generator=self._rng, dtype=mu.dtype, device=mu.device)
-        )
-        z = mu + eps * (0.5 * logvar).exp()
+        z = mu + self.randn_like(mu) * (0.5 * logvar).exp()
         rec = 0.5 * (x - self.decoder(z)).pow(2).mean()
         kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(-1).mean()
         return TensorDict({"loss_reconstruction": rec, "loss_kl": self.kl_weight * kl / self._n}, batch_size=[])
