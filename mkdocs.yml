@@ -16,6 +16,7 @@ nav:
   - Design: design.md
   - Results: results.md
   - Performance: performance.md
+  - Earlier performance: performance_history.md
   - Testing: testing.md
   - API reference: api.md
   - Earlier results: history.md
