@@ -232,7 +232,8 @@ class PPOConfig:
     memory_weighting: Literal["uniform", "novelty"] = "uniform"
     memory_probability: float | Literal["auto"] = 1.0
     """chance that a reset starts from a memory state (from the second epoch on); ``auto``: a share that
-    adapts each epoch, within [0.1, 0.9], by ``memory_share_rule`` (``envs.AdaptiveResetShare``).
+    adapts each epoch, within [0.1, 0.9] (``goal_learned``: 1 until it switches), by ``memory_share_rule``
+    (``envs.AdaptiveResetShare``).
     1.0 (Appendix A) starts every episode from memory, so once the start is
     familiar the policy never trains from it (MiniGrid's resettable arm learns
     the goal from memory states, not from the env's start); below 1 the other
