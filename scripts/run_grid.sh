@@ -23,7 +23,9 @@
 # that nothing else wants, so the test suite (and Ray's workers, which Ray starts at nice 15) run at full speed
 # beside them. RUN_GRID_ROOT (default runs/grid) and RUN_GRID_EXPORT (default results/exploration/runs) move the
 # runs, logs and stop files, and the exported cells. To resume a grid in the tree it started from (after a reboot killed the lanes, say), name that tree:
-# RUN_GRID_TREE=/tmp/grid_tree.XXXX bash scripts/run_grid.sh "..." "..." (it is then kept at the end).
+# RUN_GRID_TREE=/tmp/grid_tree.XXXX bash scripts/run_grid.sh "..." "..." (it is then kept at the end). A lane keeps the
+# cell it runs in runs/grid/running_A (or running_B) until the cell ends, and takes that cell first when it starts again,
+# so a killed lane loses no cell of its queue.
 set -euo pipefail
 # Linux puts each session's processes in one scheduling group (autogroup) and shares the CPU fairly between the
 # groups, whatever their processes' nice values: beside a shell's foreground work, lanes at nice 19 in a group of
@@ -76,15 +78,20 @@ lane() {
     if [ "${cells:0:1}" != @ ]; then read -r -a list <<< "$cells"; fi
     while true; do
         [ -f "$root/stop_$name" ] && break
-        if [ "${cells:0:1}" = @ ]; then
+        if [ -s "$root/running_$name" ]; then
+            # the cell this lane ran when it was killed (a reboot, a session's end): it resumes from its checkpoint
+            cell=$(cat "$root/running_$name")
+        elif [ "${cells:0:1}" = @ ]; then
             cell=$(bash scripts/grid_queue.sh pop "${cells:1}" 2>> "$root/lane_$name.log") || break
         else
             cell=${list[0]:-}
             list=("${list[@]:1}")
         fi
         [ -n "$cell" ] || break
+        echo "$cell" > "$root/running_$name"
         if [ "${cell%%:*}" = reference ]; then
             reference_cell "$name" "$cell"
+            rm -f "$root/running_$name"
             continue
         fi
         IFS=: read -r env method seed frames extra <<< "$cell"
@@ -102,6 +109,7 @@ lane() {
             --frames "$frames" --seeds "$seed" --methods "$method" ${tag[@]+"${tag[@]}"} --root "$root" --export "$export_to" \
             eval_every=0 ${args[@]+"${args[@]}"}) >> "$root/lane_$name.log" 2>&1 || echo "$(date +%H:%M:%S) FAILED $cell" >> "$root/lane_$name.log"
         echo "$(date +%H:%M:%S) end $cell" >> "$root/lane_$name.log"
+        rm -f "$root/running_$name"
     done
 }
 

@@ -39,7 +39,8 @@ def test_a_lane_on_a_queue_and_a_lane_on_a_list_each_run_and_export_their_cells(
     """The script end to end, on two tiny random-policy cells: lane A takes its cell from a queue file, lane B
     from its list; each runs in a frozen worktree of HEAD and is exported; the worktree is removed afterwards.
     Lane B also runs a reference cell (our plain PPO on FetchReach, reference_ppo.py's), twice: the second
-    finds it exported. (Two lanes on one queue are two pops of one file, tested above.)"""
+    finds it exported. Lane A finds the cell it ran when it was killed in running_A and runs it before its queue.
+    (Two lanes on one queue are two pops of one file, tested above.)"""
     tiny = "num_envs=2,rollout_steps=64,pictures=false"
     reference = f"reference:ours:FetchReach-v4:0:128:{tiny}"
     queue = tmp_path / "queue.txt"
@@ -51,6 +52,9 @@ def test_a_lane_on_a_queue_and_a_lane_on_a_list_each_run_and_export_their_cells(
         "RUN_GRID_REFERENCE_EXPORT": str(tmp_path / "reference"),
         "RUN_GRID_NICE": "0",
     }
+    killed = f"multiroom:random:2:128:{tiny}"
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "running_A").write_text(killed + "\n")
     trees = subprocess.run(["git", "worktree", "list"], cwd=ROOT, capture_output=True, text=True).stdout
     run = subprocess.run(
         ["bash", "scripts/run_grid.sh", f"@{queue}", f"multiroom:random:1:128:{tiny} {reference} {reference}"],
@@ -67,7 +71,7 @@ def test_a_lane_on_a_queue_and_a_lane_on_a_list_each_run_and_export_their_cells(
         n: [line.split(" start ")[1] for line in log.splitlines() if " start " in line] for n, log in logs.items()
     }
     assert starts == {
-        "A": [f"multiroom:random:0:128:{tiny}"],
+        "A": [killed, f"multiroom:random:0:128:{tiny}"],
         "B": [f"multiroom:random:1:128:{tiny}", reference, reference],
     }
     assert "FAILED" not in logs["A"] + logs["B"]
@@ -77,7 +81,8 @@ def test_a_lane_on_a_queue_and_a_lane_on_a_list_each_run_and_export_their_cells(
     assert json.loads((ours / "config.json").read_text())["novelty"] == "none"
     assert (ours / "csv" / "scalars" / "train" / "success_rate.csv").read_text().startswith("128,")  # one batch
     assert not (ours / "checkpoint.pt").exists()
-    for seed in (0, 1):
+    assert not list((tmp_path / "runs").glob("running_*"))  # no lane is running a cell any more
+    for seed in (0, 1, 2):
         cfg = json.loads((tmp_path / "export" / "multiroom" / "random" / f"seed{seed}" / "config.json").read_text())
         assert cfg["seed"] == seed and cfg["policy"] == "random" and cfg["num_envs"] == 2 and cfg["eval_every"] == 0
     assert subprocess.run(["git", "worktree", "list"], cwd=ROOT, capture_output=True, text=True).stdout == trees
