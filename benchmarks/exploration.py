@@ -72,7 +72,12 @@ METHODS = {
     # the same, the episodic bonus measuring states in E3B's inverse-dynamics embedding instead of E(s)
     "adventurer_e3b": ["novelty=bigan", "episodic=product", "episodic_embedding=inverse_dynamics"],
     # the share of resets from memory adapts to how often fresh starts still reach new states
-    "adventurer_reset_auto": ["novelty=bigan", "resettable=true", "memory_probability=auto"],
+    "adventurer_reset_auto": [
+        "novelty=bigan",
+        "resettable=true",
+        "memory_probability=auto",
+        "memory_share_rule=new_states",
+    ],
     # ... or to how far episodes from the env's start lag those from the memory in success
     "adventurer_reset_success": [
         "novelty=bigan",

@@ -65,6 +65,8 @@ def test_every_arm_is_a_valid_config_with_its_own_curve_label(tmp_path):
     assert cfg.novelty == "bigan" and cfg.resettable and cfg.memory_probability == 1.0
     cfg = parse_overrides(["env=multiroom", *mod.arm_args("adventurer_reset_auto", "rnd")])
     assert cfg.resettable and cfg.memory_probability == "auto" and cfg.memory_share_rule == "new_states"
+    # a user's memory_probability=auto takes the rule the grids keep; the new_states arm names its own rule
+    assert parse_overrides(["resettable=true", "memory_probability=auto"]).memory_share_rule == "goal_learned"
     cfg = parse_overrides(["env=multiroom", *mod.arm_args("adventurer_reset_success", "rnd")])
     assert cfg.memory_probability == "auto" and cfg.memory_share_rule == "success_gap"
     assert parse_overrides(["env=multiroom", *mod.arm_args("ensemble", "rnd")]).novelty == "bigan+rnd"

@@ -111,7 +111,7 @@ def make_worker_env(
     memory_weighting: str = "uniform",
     epoch_length: int | None = None,
     memory_probability: float | str = 1.0,
-    memory_share_rule: str = "new_states",
+    memory_share_rule: str = "goal_learned",
     **env_kwargs,
 ) -> EnvBase:
     """Worker ``worker``'s envs (:func:`~torchrl_adventurer.envs.factory.make_env`

@@ -238,10 +238,11 @@ class PPOConfig:
     familiar the policy never trains from it (MiniGrid's resettable arm learns
     the goal from memory states, not from the env's start); below 1 the other
     episodes start where the env starts"""
-    memory_share_rule: Literal["new_states", "success_gap", "start_success", "goal_learned"] = "new_states"
-    """``memory_probability=auto``'s rule: ``new_states``, from 0.5 towards the share of fresh-start episodes
-    that reach no state above the memory's bar; ``success_gap``, 0.9 while episodes from the env's start
-    succeed as often as those from the memory, lower as they lag (0.1 when none succeeds);
+    memory_share_rule: Literal["new_states", "success_gap", "start_success", "goal_learned"] = "goal_learned"
+    """``memory_probability=auto``'s rule (default ``goal_learned``, the one the grids keep): ``new_states``,
+    from 0.5 towards the share of fresh-start episodes that reach no state above the memory's bar;
+    ``success_gap``, 0.9 while episodes from the env's start succeed as often as those from the memory, lower
+    as they lag (0.1 when none succeeds);
     ``start_success``, 0.9 until an episode succeeds, then 0.1 + 0.8 x the start's success rate;
     ``goal_learned``, 1 (Appendix A) until half the memory's episodes reach the goal flag (never on Atari,
     which has none), then 0.1 + 0.8 x the start's success rate"""
@@ -390,7 +391,7 @@ class PPOConfig:
             )
         if not self.resettable and self.memory_probability != 1.0:
             errs.append("memory_probability is a resettable=true key: set resettable=true")
-        if self.memory_share_rule != "new_states" and self.memory_probability != "auto":
+        if self.memory_share_rule != "goal_learned" and self.memory_probability != "auto":
             errs.append(
                 f"memory_share_rule={self.memory_share_rule} sets an adaptive share: set memory_probability=auto"
             )

@@ -47,7 +47,7 @@ def _env(rising: bool, share: AdaptiveResetShare):
 
 @pytest.mark.parametrize("rising", [False, True])
 def test_the_share_rises_when_fresh_starts_find_nothing_new_and_falls_when_they_do(rising):
-    share = AdaptiveResetShare(initial=0.5, low=0.1, high=0.9, smoothing=0.2)
+    share = AdaptiveResetShare(rule="new_states", initial=0.5, low=0.1, high=0.9, smoothing=0.2)
     env, reset = _env(rising, share)
     td = env.rollout(200, break_when_any_done=False)  # 20 epochs
     from_memory = td["next", "reset_from_memory"][td["next", "done"]].float().mean()
@@ -59,22 +59,23 @@ def test_the_share_rises_when_fresh_starts_find_nothing_new_and_falls_when_they_
 
 
 def test_epochs_without_a_fresh_start_keep_the_share():
-    share = AdaptiveResetShare(initial=0.7)
+    share = AdaptiveResetShare(rule="new_states", initial=0.7)
     share.episode_ended(from_memory=True, reached_new=False)  # a memory episode: not what the rule measures
     share.epoch_ended()
     assert share.probability == 0.7
     share.episode_ended(from_memory=False, reached_new=False)
     share.epoch_ended()
     assert share.probability == pytest.approx(0.8 * 0.7 + 0.2)
-    copy = AdaptiveResetShare()
+    copy = AdaptiveResetShare(rule="new_states")
     copy.load_state_dict(share.state_dict())
     assert copy.probability == share.probability
-    old = AdaptiveResetShare()  # a checkpoint from before the success rules: the epoch's fresh-start count alone
+    # a checkpoint from before the success rules: the epoch's fresh-start count alone
+    old = AdaptiveResetShare(rule="new_states")
     old.load_state_dict({"probability": 0.7, "ended": 1, "reached": 0})
     old.epoch_ended()
     assert old.probability == pytest.approx(0.8 * 0.7 + 0.2)
     with pytest.raises(ValueError, match="low <= initial <= high"):
-        AdaptiveResetShare(initial=0.95)
+        AdaptiveResetShare(rule="new_states", initial=0.95)
 
 
 def _epoch(share: AdaptiveResetShare, memory: tuple[int, int], start: tuple[int, int], *, goal: bool = True) -> float:

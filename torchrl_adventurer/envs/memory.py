@@ -346,7 +346,7 @@ class AdaptiveResetShare:
     Appendix A restores a memory state at every reset; on a task whose start
     the policy must learn from (MiniGrid's fixed layout) the policy then never
     trains from it, and on one whose start is familiar at once (Montezuma's
-    first room) every fresh start is wasted. Two rules set the share ``p``,
+    first room) every fresh start is wasted. Four rules set the share ``p``,
     each clipped to ``[low, high]`` (both kinds of episode stay, so the
     signal stays measured):
 
@@ -406,7 +406,8 @@ class AdaptiveResetShare:
 
     Keyword Args:
         rule: ``"new_states"``, ``"success_gap"``, ``"start_success"`` or ``"goal_learned"``.
-            Default: ``"new_states"``.
+            Default: ``"goal_learned"``, the rule the grids keep (the others
+            are kept for their grid cells and for comparison).
         initial: the share before any epoch. Default: 0.5 (``goal_learned``: ``explore``).
         low: the share's lower bound. Default: 0.1.
         high: the share's upper bound. Default: 0.9.
@@ -416,7 +417,7 @@ class AdaptiveResetShare:
             memory's episodes. Default: 0.5.
 
     Examples:
-        >>> share = AdaptiveResetShare()
+        >>> share = AdaptiveResetShare(rule="new_states")
         >>> for reached in (False, False, False, True):
         ...     share.episode_ended(from_memory=False, reached_new=reached)
         >>> share.epoch_ended(); round(share.probability, 3)  # q = 0.25: 0.8 * 0.5 + 0.2 * 0.75
@@ -437,7 +438,7 @@ class AdaptiveResetShare:
     def __init__(
         self,
         *,
-        rule: str = "new_states",
+        rule: str = "goal_learned",
         initial: float | None = None,
         low: float = 0.1,
         high: float = 0.9,
