@@ -391,7 +391,8 @@ class PPOConfig:
             )
         if not self.resettable and self.memory_probability != 1.0:
             errs.append("memory_probability is a resettable=true key: set resettable=true")
-        if self.memory_share_rule != "goal_learned" and self.memory_probability != "auto":
+        # a rule other than the field's default was asked for (the class attribute is the default)
+        if self.memory_share_rule != type(self).memory_share_rule and self.memory_probability != "auto":
             errs.append(
                 f"memory_share_rule={self.memory_share_rule} sets an adaptive share: set memory_probability=auto"
             )
