@@ -101,6 +101,8 @@ METHODS = {
     ],
     # one estimator of the BiGAN and RND, their standardised scores averaged
     "ensemble": ["novelty=bigan+rnd"],
+    # ... over their running std without centring: non-negative, where the z-scores pay most steps a negative reward
+    "ensemble_scale": ["novelty=bigan+rnd", 'novelty_kwargs={"standardize":"scale"}'],
     # the paper's method as written: Eq. 5's normaliser (every other arm takes --intrinsic-norm, RND's)
     "adventurer_eq5": ["novelty=bigan", "intrinsic_norm=eq5"],
 }

@@ -23,6 +23,7 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "adventurer_reset_start": "multiroom / ppo + bigan / resettable, adaptive share of resets (start success)",
     "adventurer_reset_learned": "multiroom / ppo + bigan / resettable, adaptive share of resets (goal learned)",
     "ensemble": "multiroom / ppo + bigan+rnd",
+    "ensemble_scale": "multiroom / ppo + bigan+rnd (scaled)",
     "adventurer_eq5": "multiroom / ppo + bigan (Eq. 5)",
 }
 #: the arms the end-to-end test runs (each arm's config is checked without a run below): random play, a
@@ -70,6 +71,8 @@ def test_every_arm_is_a_valid_config_with_its_own_curve_label(tmp_path):
     cfg = parse_overrides(["env=multiroom", *mod.arm_args("adventurer_reset_success", "rnd")])
     assert cfg.memory_probability == "auto" and cfg.memory_share_rule == "success_gap"
     assert parse_overrides(["env=multiroom", *mod.arm_args("ensemble", "rnd")]).novelty == "bigan+rnd"
+    cfg = parse_overrides(["env=multiroom", *mod.arm_args("ensemble_scale", "rnd")])
+    assert cfg.novelty == "bigan+rnd" and cfg.estimator_kwargs()["standardize"] == "scale"
     assert parse_overrides(["env=multiroom", *mod.arm_args("adventurer_episodic", "rnd")]).episodic == "product"
 
 

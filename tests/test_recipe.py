@@ -535,6 +535,25 @@ def test_an_ensemble_with_the_episodic_bonus_runs_and_checkpoints_its_parts(tmp_
     assert {k.split(".")[1] for k in parts["estimator"] if k.startswith("members.")} == {"bigan", "rnd"}
 
 
+def test_a_scale_standardised_ensemble_takes_the_episodic_product(tmp_path):
+    members = (
+        '{"standardize": "scale", "members_kwargs": {"bigan": {"latent_dim": 8, "hidden": 32, "channels": [8, 8, 8]}, '
+        '"rnd": {"latent_dim": 8, "hidden": 32}}}'
+    )
+    out = _run(
+        tmp_path,
+        "env=multiroom",
+        "novelty=bigan+rnd",
+        "episodic=product",
+        f"novelty_kwargs={members}",
+        "intrinsic_norm=rnd",
+        "total_frames=128",
+    )
+    negative = (out / "csv" / "scalars" / "novelty" / "intrinsic_reward_negative.csv").read_text().splitlines()
+    # uncentred and under RND's normaliser (which divides without centring), no step's intrinsic reward is negative
+    assert [float(r.split(",")[1]) for r in negative] == [0.0, 0.0]
+
+
 def test_e3b_inverse_dynamics_embedding_trains_and_checkpoints(tmp_path):
     out = _run(
         tmp_path,

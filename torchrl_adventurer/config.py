@@ -169,7 +169,8 @@ class PPOConfig:
     # ---- novelty / intrinsic reward
     novelty: str = "bigan"
     """novelty estimator by registry name, registry names joined by ``+`` for an ensemble of them
-    (``bigan+rnd``: standardised scores, averaged; ``novelty_kwargs={"combine":"max"}`` for their max),
+    (``bigan+rnd``: standardised scores, averaged; ``novelty_kwargs={"combine":"max"}`` for their max,
+    ``{"standardize":"scale"}`` for scores over their running std without centring, non-negative),
     or ``none`` for plain PPO"""
     novelty_kwargs: dict = field(default_factory=dict)
     """estimator keyword arguments, e.g. ``novelty_kwargs={"latent_dim":32}`` (JSON)"""
@@ -321,10 +322,11 @@ class PPOConfig:
             )
         if self.episodic != "none" and self.novelty == "none":
             errs.append(f"episodic={self.episodic} combines an episodic bonus with the global novelty: set novelty=...")
-        if self.episodic == "product" and "+" in self.novelty:
+        if self.episodic == "product" and "+" in self.novelty and self.novelty_kwargs.get("standardize") != "scale":
             errs.append(
                 f"episodic=product needs non-negative global novelty, and an ensemble ({self.novelty}) scores in "
-                "standard units (negative below its members' means): set episodic=sum"
+                "standard units (negative below its members' means): set episodic=sum, or "
+                'novelty_kwargs={"standardize":"scale"} (its members\' scores over their running std, uncentred)'
             )
         if self.episodic_embedding != "estimator" and self.episodic == "none":
             errs.append(

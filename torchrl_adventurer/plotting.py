@@ -49,6 +49,8 @@ def _label(run_dir: Path) -> str:
                 "" if p == 1.0 else f", adaptive share of resets{rule}" if p == "auto" else f", {p:g} of resets"
             )
         bonus = "ppo" if novelty == "none" else f"ppo + {novelty}"
+        if "+" in novelty and (c.get("novelty_kwargs") or {}).get("standardize") == "scale":
+            bonus += " (scaled)"
         if c.get("episodic", "none") != "none":
             bonus += " x episodic" if c["episodic"] == "product" else " + episodic"
             if c.get("episodic_embedding", "estimator") == "inverse_dynamics":

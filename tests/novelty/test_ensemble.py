@@ -15,18 +15,33 @@ def _ensemble(**kw):
     return make_estimator("bigan+rnd", (6,), **KW, **kw)
 
 
+@pytest.mark.parametrize("standardize", ["zscore", "scale"])
 @pytest.mark.parametrize("combine", ["mean", "max"])
-def test_the_score_is_the_combination_of_the_members_standardised_scores(combine):
-    est = _ensemble(combine=combine)
+def test_the_score_is_the_combination_of_the_members_standardised_scores(combine, standardize):
+    est = _ensemble(combine=combine, standardize=standardize)
     data, probe = torch.randn(256, 6), torch.randn(9, 6) * 2
     est.update_normalizer(data)  # the members' input normalisers, then the score statistics
     bigan, rnd = est.members["bigan"], est.members["rnd"]
     z = []
     for m in (bigan, rnd):
         seen = m.score(data)  # the member on its own: its own preprocessing and input normaliser
-        z.append((m.score(probe) - seen.mean()) / seen.std(unbiased=False))
+        centre = seen.mean() if standardize == "zscore" else 0.0
+        z.append((m.score(probe) - centre) / seen.std(unbiased=False))
     want = torch.stack(z, -1).mean(-1) if combine == "mean" else torch.stack(z, -1).amax(-1)
     torch.testing.assert_close(est.score(probe), want, rtol=1e-4, atol=1e-4)
+
+
+def test_scale_standardisation_keeps_scores_non_negative_where_z_scores_are_not():
+    zscore, scale = _ensemble(), _ensemble(standardize="scale")
+    scale.load_state_dict(zscore.state_dict())  # the same members, the same statistics
+    data = torch.randn(256, 6)
+    for est in (zscore, scale):
+        est.update_normalizer(data)
+    z, s = zscore.score(data), scale.score(data)
+    assert bool((z < 0).any()) and bool((s >= 0).all())  # below the members' means a z-score is negative
+    # with the mean, both rank states alike: they differ by the constant mean_m(mu_m / sigma_m)
+    torch.testing.assert_close(s - z, torch.full_like(z, float((s - z).mean())), rtol=1e-4, atol=1e-4)
+    assert "standardize='scale'" in repr(scale)
 
 
 def test_before_any_statistics_the_raw_scores_combine():
@@ -78,8 +93,12 @@ def test_names_and_settings_are_checked():
         EnsembleNovelty({"a": _ensemble(), "b": make_estimator("rnd", (6,))})
     assert make_estimator("bigan+rnd", (6,), alpha=0.5).members["bigan"].alpha == 0.5  # alpha reaches the BiGAN
     assert parse_overrides(["novelty=bigan+rnd", "episodic=sum"]).estimator_kwargs() == {"alpha": 0.9}
-    with pytest.raises(ValueError, match="episodic=product needs non-negative.*set episodic=sum"):
+    with pytest.raises(ValueError, match="episodic=product needs non-negative.*set episodic=sum.*standardize"):
         parse_overrides(["novelty=bigan+rnd", "episodic=product"])
+    cfg = parse_overrides(["novelty=bigan+rnd", 'novelty_kwargs={"standardize":"scale"}', "episodic=product"])
+    assert make_estimator(cfg.novelty, (6,), **KW, **cfg.estimator_kwargs()).standardize == "scale"
+    with pytest.raises(ValueError, match="standardize must be 'zscore' or 'scale', got 'minmax'"):
+        make_estimator("bigan+rnd", (6,), standardize="minmax")
 
 
 @pytest.mark.parametrize("name", ["rnd", "bigan", "bigan+rnd"])

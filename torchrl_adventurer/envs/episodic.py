@@ -321,8 +321,8 @@ class CombinedNovelty(Transform):
     mean (buffers, all-time, updated by ``forward`` on collected batches; in an
     env, ``_step`` uses the current means and never updates them), so that
     neither term's units decide the mix.
-    The product needs non-negative scores: every registered estimator's but
-    an ensemble's standardised ones, which take ``sum``.
+    The product needs non-negative scores: every registered estimator's, and
+    an ensemble's with ``standardize="scale"``; an ensemble's z-scores take ``sum``.
 
     Args:
         in_keys: ``[global_key, episodic_key]``. Default: ``["novelty", "episodic_novelty"]``.
@@ -402,7 +402,8 @@ class CombinedNovelty(Transform):
             raise ValueError(
                 f"CombinedNovelty(mode='product') got negative global novelty ({self.in_keys[0]!r}, "
                 f"min {float(g.min()):.3g}): "
-                "the product needs non-negative scores; an ensemble's standardised scores take mode='sum'"
+                "the product needs non-negative scores; an ensemble's z-scores take mode='sum' "
+                "(or build it with standardize='scale')"
             )
         scales = (1.0, 1.0)
         if self.mode == "sum":

@@ -22,12 +22,22 @@ __all__ = ["EnsembleNovelty"]
 class EnsembleNovelty(NoveltyEstimator):
     """Members' scores standardised by their running statistics, then combined.
 
-    ``score(s) = combine_m (B_m(s) - mu_m) / sigma_m`` with ``combine`` the
-    mean or the max over members ``m``, and ``mu_m``, ``sigma_m`` the running
-    mean and std of member ``m``'s scores on the states fed to
-    :meth:`update_normalizer` (every collected batch the trainer fits, and the
-    warm-up's random states): without them the member whose scores have the
-    largest units would decide alone. Before any update the raw scores combine.
+    ``score(s) = combine_m (B_m(s) - mu_m) / sigma_m`` (``standardize="zscore"``)
+    or ``combine_m B_m(s) / sigma_m`` (``standardize="scale"``), with
+    ``combine`` the mean or the max over members ``m``, and ``mu_m``,
+    ``sigma_m`` the running mean and std of member ``m``'s scores on the
+    states fed to :meth:`update_normalizer` (every collected batch the trainer
+    fits, and the warm-up's random states): without them the member whose
+    scores have the largest units would decide alone. Before any update the
+    raw scores combine.
+
+    With ``combine="mean"`` the two rank states alike; they differ in sign. A z-score
+    is negative below a member's running mean, and while novelty falls (as it
+    does while the members learn) most states score below it: under RND's
+    normaliser, which divides without centring, most steps then get a negative
+    intrinsic reward, a cost per step. ``scale`` keeps every member's
+    non-negative score non-negative, so its units match a single estimator's and
+    E3B's product (``episodic=product``) takes it.
 
     Each member keeps its own input normaliser, loss terms and optimisers: the
     loss terms are the members' prefixed with their names
@@ -40,6 +50,8 @@ class EnsembleNovelty(NoveltyEstimator):
 
     Keyword Args:
         combine: ``"mean"`` (default) or ``"max"``.
+        standardize: ``"zscore"`` (default: what the grids' ``ensemble`` arm
+            ran) or ``"scale"`` (no centring; non-negative).
 
     Examples:
         >>> from torchrl_adventurer.novelty import NoveltyTrainer, make_estimator
@@ -50,7 +62,13 @@ class EnsembleNovelty(NoveltyEstimator):
         torch.Size([3])
     """
 
-    def __init__(self, members: Mapping[str, NoveltyEstimator], *, combine: Literal["mean", "max"] = "mean"):
+    def __init__(
+        self,
+        members: Mapping[str, NoveltyEstimator],
+        *,
+        combine: Literal["mean", "max"] = "mean",
+        standardize: Literal["zscore", "scale"] = "zscore",
+    ):
         members = dict(members)
         if len(members) < 2:
             raise ValueError(f"an ensemble needs at least two members, got {list(members)}")
@@ -64,9 +82,12 @@ class EnsembleNovelty(NoveltyEstimator):
             raise TypeError(f"ensemble members must be non-ensemble NoveltyEstimators: {bad}")
         if combine not in ("mean", "max"):
             raise ValueError(f"combine must be 'mean' or 'max', got {combine!r}")
+        if standardize not in ("zscore", "scale"):
+            raise ValueError(f"standardize must be 'zscore' or 'scale', got {standardize!r}")
         super().__init__(next(iter(shapes.values())), normalize_obs=False)
         self.members = torch.nn.ModuleDict(members)
         self.combine = combine
+        self.standardize = standardize
         n = len(members)
         self.register_buffer("score_mean", torch.zeros(n, dtype=torch.float64))
         self.register_buffer("score_var", torch.ones(n, dtype=torch.float64))
@@ -110,11 +131,13 @@ class EnsembleNovelty(NoveltyEstimator):
             )
 
     def standardized(self, x: torch.Tensor) -> torch.Tensor:
-        """``[N, members]``: each member's score over its running mean and std."""
+        """``[N, members]``: each member's score less its running mean (``zscore`` only), over its running std."""
         s = self.raw_scores(x)
         seen = self.score_count > 0
-        mean = torch.where(seen, self.score_mean, 0.0).to(s.dtype)
         std = torch.where(seen, self.score_var.sqrt().clamp_min(1e-8), 1.0).to(s.dtype)
+        if self.standardize == "scale":
+            return s / std
+        mean = torch.where(seen, self.score_mean, 0.0).to(s.dtype)
         return (s - mean) / std
 
     def _score(self, x: torch.Tensor) -> torch.Tensor:
@@ -153,7 +176,7 @@ class EnsembleNovelty(NoveltyEstimator):
         return logs
 
     def extra_repr(self) -> str:
-        return f"observation_shape={self.observation_shape}, combine={self.combine!r}"
+        return f"observation_shape={self.observation_shape}, combine={self.combine!r}, standardize={self.standardize!r}"
 
 
 def make_ensemble(
@@ -161,6 +184,7 @@ def make_ensemble(
     observation_shape: Sequence[int],
     *,
     combine: Literal["mean", "max"] = "mean",
+    standardize: Literal["zscore", "scale"] = "zscore",
     members_kwargs: Mapping[str, dict] | None = None,
     **shared,
 ) -> EnsembleNovelty:
@@ -186,4 +210,4 @@ def make_ensemble(
         raise ValueError(
             f"unknown ensemble keywords {sorted(extra)}: give member settings as members_kwargs={{name: {{...}}}}"
         )
-    return EnsembleNovelty(members, combine=combine)
+    return EnsembleNovelty(members, combine=combine, standardize=standardize)
