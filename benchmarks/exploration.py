@@ -105,6 +105,10 @@ METHODS = {
     "ensemble_scale": ["novelty=bigan+rnd", 'novelty_kwargs={"standardize":"scale"}'],
     # the paper's method as written: Eq. 5's normaliser (every other arm takes --intrinsic-norm, RND's)
     "adventurer_eq5": ["novelty=bigan", "intrinsic_norm=eq5"],
+    # ... with beta scaled by the ratio of the two normalisers' per-step intrinsic std on the fixed layout (0.58-0.71
+    # against 0.006-0.010 after 200k frames: about 1/75), so that Eq. 5's reward weighs what RND's does: is it the
+    # scale that loses, or the centring?
+    "adventurer_eq5_small_beta": ["novelty=bigan", "intrinsic_norm=eq5", "beta=0.004"],
 }
 #: config keys that make the arms what they are, or only say where and how a run ran: every other key is
 #: a setting the arms of one grid must share (``settings`` in the aggregate; a difference is reported)
@@ -123,6 +127,7 @@ ARM_KEYS = frozenset(
         "episodic_ridge",
         "episodic_embedding",
         "intrinsic_norm",
+        "beta",
     }
 )
 RUN_KEYS = frozenset(

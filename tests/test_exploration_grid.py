@@ -25,6 +25,7 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "ensemble": "multiroom / ppo + bigan+rnd",
     "ensemble_scale": "multiroom / ppo + bigan+rnd (scaled)",
     "adventurer_eq5": "multiroom / ppo + bigan (Eq. 5)",
+    "adventurer_eq5_small_beta": "multiroom / ppo + bigan (Eq. 5), beta 0.004",
 }
 #: the arms the end-to-end test runs (each arm's config is checked without a run below): random play, a
 #: resettable arm and an episodic one, so that every kind of curve and metric is drawn (plain PPO's curves are
@@ -57,7 +58,7 @@ def test_every_arm_is_a_valid_config_with_its_own_curve_label(tmp_path):
     assert set(LABELS) == set(mod.METHODS)
     for method in mod.METHODS:
         cfg = parse_overrides(["env=multiroom", *mod.arm_args(method, "rnd")])
-        expected_norm = "eq5" if method in ("adventurer_eq5",) or cfg.novelty == "none" else "rnd"
+        expected_norm = "eq5" if method.startswith("adventurer_eq5") or cfg.novelty == "none" else "rnd"
         assert cfg.intrinsic_norm == expected_norm, method
         (tmp_path / method).mkdir()
         (tmp_path / method / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
@@ -74,6 +75,9 @@ def test_every_arm_is_a_valid_config_with_its_own_curve_label(tmp_path):
     cfg = parse_overrides(["env=multiroom", *mod.arm_args("ensemble_scale", "rnd")])
     assert cfg.novelty == "bigan+rnd" and cfg.estimator_kwargs()["standardize"] == "scale"
     assert parse_overrides(["env=multiroom", *mod.arm_args("adventurer_episodic", "rnd")]).episodic == "product"
+    cfg = parse_overrides(["env=multiroom", *mod.arm_args("adventurer_eq5_small_beta", "rnd")])
+    assert cfg.intrinsic_norm == "eq5" and cfg.beta == 0.004  # beta makes this arm: not a setting every arm shares
+    assert "beta" in mod.ARM_KEYS
 
 
 def test_the_grid_runs_on_minigrid_and_aggregates(tmp_path, capsys, monkeypatch):

@@ -57,6 +57,8 @@ def _label(run_dir: Path) -> str:
                 bonus += " (E3B's embedding)"
         if novelty != "none" and c.get("intrinsic_norm") == "eq5":
             bonus += " (Eq. 5)"
+        if novelty != "none" and c.get("beta", 0.3) != 0.3:
+            bonus += f", beta {c['beta']:g}"
         return f"{c.get('env', '?')} / " + bonus + resets
     return run_dir.name
 
