@@ -36,7 +36,7 @@ class EnsembleNovelty(NoveltyEstimator):
     does while the members learn) most states score below it: under RND's
     normaliser, which divides without centring, most steps then get a negative
     intrinsic reward, a cost per step. ``scale`` keeps every member's
-    non-negative score non-negative, so its units match a single estimator's and
+    non-negative score non-negative, the sign of a single estimator's, so
     E3B's product (``episodic=product``) takes it.
 
     Each member keeps its own input normaliser, loss terms and optimisers: the
