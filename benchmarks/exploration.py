@@ -99,6 +99,15 @@ METHODS = {
         "memory_probability=auto",
         "memory_share_rule=goal_learned",
     ],
+    # the two robust parts together: E3B's episodic bonus on E(s) (the procedural grids' best arm) under the
+    # goal_learned share of resets from memory (Appendix A's premise until the memory's episodes reach the goal)
+    "adventurer_episodic_reset_learned": [
+        "novelty=bigan",
+        "episodic=product",
+        "resettable=true",
+        "memory_probability=auto",
+        "memory_share_rule=goal_learned",
+    ],
     # one estimator of the BiGAN and RND, their standardised scores averaged
     "ensemble": ["novelty=bigan+rnd"],
     # ... over their running std without centring: non-negative, where the z-scores pay most steps a negative reward

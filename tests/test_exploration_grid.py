@@ -22,6 +22,9 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "adventurer_reset_success": "multiroom / ppo + bigan / resettable, adaptive share of resets (success gap)",
     "adventurer_reset_start": "multiroom / ppo + bigan / resettable, adaptive share of resets (start success)",
     "adventurer_reset_learned": "multiroom / ppo + bigan / resettable, adaptive share of resets (goal learned)",
+    "adventurer_episodic_reset_learned": (
+        "multiroom / ppo + bigan x episodic / resettable, adaptive share of resets (goal learned)"
+    ),
     "ensemble": "multiroom / ppo + bigan+rnd",
     "ensemble_scale": "multiroom / ppo + bigan+rnd (scaled)",
     "adventurer_eq5": "multiroom / ppo + bigan (Eq. 5)",
@@ -75,6 +78,8 @@ def test_every_arm_is_a_valid_config_with_its_own_curve_label(tmp_path):
     cfg = parse_overrides(["env=multiroom", *mod.arm_args("ensemble_scale", "rnd")])
     assert cfg.novelty == "bigan+rnd" and cfg.estimator_kwargs()["standardize"] == "scale"
     assert parse_overrides(["env=multiroom", *mod.arm_args("adventurer_episodic", "rnd")]).episodic == "product"
+    cfg = parse_overrides(["env=multiroom", *mod.arm_args("adventurer_episodic_reset_learned", "rnd")])
+    assert cfg.episodic == "product" and cfg.resettable and cfg.memory_share_rule == "goal_learned"
     cfg = parse_overrides(["env=multiroom", *mod.arm_args("adventurer_eq5_small_beta", "rnd")])
     assert cfg.intrinsic_norm == "eq5" and cfg.beta == 0.004  # beta makes this arm: not a setting every arm shares
     assert "beta" in mod.ARM_KEYS
