@@ -59,6 +59,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 METHODS = {
     "random": ["policy=random", "novelty=none"],
+    # the premise's control: a uniform-random policy started from the BiGAN's most novel states, which it trains
+    # only to rank them (what the premise buys without a learned policy)
+    "random_reset": ["policy=random", "novelty=bigan", "resettable=true"],
     "ppo": ["novelty=none"],
     "ppo_rnd": ["novelty=rnd"],
     "adventurer": ["novelty=bigan"],

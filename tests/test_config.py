@@ -41,7 +41,17 @@ VALIDATE_CASES = [
         r"intrinsic_norm_decay must lie in \(0, 1\), or be none .*, got 1\.0",
     ),
     ("obs_norm_warmup", ["obs_norm_warmup=-1"], r"obs_norm_warmup must be >= 0, got -1"),
-    ("random_policy", ["policy=random"], r"policy=random trains nothing: set novelty=none \(and resettable=false\)"),
+    ("random_policy", ["policy=random"], r"policy=random trains nothing, .* set novelty=none, or resettable=true"),
+    (
+        "random_policy_premise_collector",
+        ["policy=random", "resettable=true", "collector=multi"],
+        r"policy=random with the premise .* collector=multi .*: set collector=single",
+    ),
+    (
+        "random_policy_episodic",
+        ["policy=random", "resettable=true", "episodic=product"],
+        r"episodic=product shapes the policy's reward, and policy=random learns none: set episodic=none",
+    ),
     (
         "resettable_without_novelty",
         ["novelty=none", "resettable=true"],

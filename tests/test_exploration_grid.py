@@ -10,6 +10,7 @@ from conftest import load_script
 
 LABELS = {  # what the curves call each arm (env / estimator / resettable, or the random policy)
     "random": "multiroom / random policy",
+    "random_reset": "multiroom / random policy / resettable (bigan ranks the memory)",
     "ppo": "multiroom / ppo",
     "ppo_rnd": "multiroom / ppo + rnd",
     "adventurer": "multiroom / ppo + bigan",
@@ -66,6 +67,8 @@ def test_every_arm_is_a_valid_config_with_its_own_curve_label(tmp_path):
         (tmp_path / method).mkdir()
         (tmp_path / method / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
         assert _label(tmp_path / method) == LABELS[method]
+    cfg = parse_overrides(["env=multiroom", *mod.arm_args("random_reset", "rnd")])
+    assert cfg.policy == "random" and cfg.novelty == "bigan" and cfg.resettable  # the premise's control
     cfg = parse_overrides(["env=multiroom", *mod.arm_args("adventurer_reset", "rnd")])
     assert cfg.novelty == "bigan" and cfg.resettable and cfg.memory_probability == 1.0
     cfg = parse_overrides(["env=multiroom", *mod.arm_args("adventurer_reset_auto", "rnd")])

@@ -404,6 +404,23 @@ def test_resettable_recipe_starts_episodes_from_memory(env, collector, probabili
     assert (out / "csv" / "scalars" / "novelty" / "memory_max.csv").is_file()
 
 
+def test_random_policy_with_the_premise_trains_only_the_estimator(tmp_path):
+    """policy=random + resettable=true: the control for the premise. Episodes start from the memory, the estimator
+    that ranks its states trains on every batch, and the policy stays as it was built (one batch or two: the
+    same actor, a different estimator); no PPO loss is logged."""
+    args = ("env=fetch_pick_and_place", "policy=random", "resettable=true", "memory_size=4", "max_episode_steps=10")
+    one = _run(tmp_path / "one", *args, "total_frames=64")
+    two = _run(tmp_path / "two", *args, "total_frames=128")
+    cfg = json.loads((two / "config.json").read_text())
+    steps = float(cfg["novelty_epochs"] * cfg["novelty_minibatches"])  # the estimator's steps per batch
+    assert [v for _, v in _logged(two, "novelty/steps")] == [steps, steps]
+    assert [f for f, v in _logged(two, "train/episodes_from_memory") if v > 0] == [128.0]  # from the 2nd epoch
+    assert not (two / "csv" / "scalars" / "train" / "loss_objective.csv").exists()
+    a, b = (load_checkpoint(out / "checkpoint.pt")["parts"] for out in (one, two))
+    assert all(torch.equal(a["actor"][k], b["actor"][k]) for k in a["actor"])
+    assert not all(torch.equal(a["estimator"][k], b["estimator"][k]) for k in a["estimator"])
+
+
 def test_recipe_command_line_help_and_bad_keys():
     import dataclasses
     import subprocess

@@ -121,7 +121,9 @@ class PPOConfig:
     # ---- collector
     policy: Literal["ppo", "random"] = "ppo"
     """``random``: a uniform-random policy that trains nothing (the exploration
-    benchmark's floor; needs ``novelty=none``)"""
+    benchmark's floor; needs ``novelty=none``, or ``resettable=true``: then the
+    estimator trains on the visited states only to rank them for the premise's
+    memory, the control that tells the premise's states from the learned policy)"""
     total_frames: int = 65_536
     """env steps to collect (agent steps; Atari frameskip 4 inside)"""
     num_envs: int = 8
@@ -383,8 +385,20 @@ class PPOConfig:
             )
         if self.obs_norm_warmup < 0:
             errs.append(f"obs_norm_warmup must be >= 0, got {self.obs_norm_warmup}")
-        if self.policy == "random" and (self.novelty != "none" or self.resettable):
-            errs.append("policy=random trains nothing: set novelty=none (and resettable=false)")
+        if self.policy == "random" and self.novelty != "none" and not self.resettable:
+            errs.append(
+                "policy=random trains nothing, and its novelty would rank states only for the resettable premise: "
+                "set novelty=none, or resettable=true"
+            )
+        if self.policy == "random" and self.resettable and self.collector != "single":
+            errs.append(
+                f"policy=random with the premise scores in this process's envs, and collector={self.collector} "
+                "would need the estimator's weights sent without a policy's: set collector=single"
+            )
+        if self.policy == "random" and self.episodic != "none":
+            errs.append(
+                f"episodic={self.episodic} shapes the policy's reward, and policy=random learns none: set episodic=none"
+            )
         if self.resettable and self.novelty == "none":
             errs.append("resettable=true needs a novelty estimator (novelty=none has no novelty to rank states by)")
         if self.novelty_concurrent and self.novelty == "none":

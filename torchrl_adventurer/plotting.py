@@ -34,8 +34,9 @@ def _label(run_dir: Path) -> str:
     cfg = run_dir / "config.json"
     if cfg.is_file():
         c = json.loads(cfg.read_text())
-        if c.get("policy") == "random":
-            return f"{c.get('env', '?')} / random policy"
+        if c.get("policy") == "random":  # with the premise, its memory ranked by the estimator's novelty
+            premise = f" / resettable ({c.get('novelty', '?')} ranks the memory)" if c.get("resettable") else ""
+            return f"{c.get('env', '?')} / random policy{premise}"
         novelty = c.get("novelty", "?")
         resets = ""
         if c.get("resettable"):

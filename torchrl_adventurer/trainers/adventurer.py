@@ -72,6 +72,9 @@ class AdventurerTrainer:
        (``episodic_embedding=inverse_dynamics``);
     7. the new weights to the collector's workers.
 
+    With ``policy=random`` and the resettable premise, steps 4 and 5 are left
+    out: the estimator trains only to rank the visited states for the memory.
+
     The resettable premise's memory (Appendix A) lives in the envs
     (:class:`~torchrl_adventurer.envs.ResetToNovelState`) and is filled as they step.
     :meth:`train` runs the loop: metrics, logging, evaluation episodes,
@@ -291,23 +294,27 @@ class AdventurerTrainer:
                 logs.update(intrinsic_logs(batch), **self.familiarity.heldout(batch["next", K.NOVELTY]))
         else:
             batch["next", K.INTRINSIC_REWARD] = torch.zeros_like(batch["next", K.REWARD])
-        with timer("gae"):
-            logs.update(advantage_logs(self.gae(batch), self.beta))
-        # novelty_concurrent: the estimator's update starts now, beside PPO's; they share no state (PPO reads the
-        # batch's rewards and the policy, the update a copy of the visited states and the estimator)
-        beside = self._beside_ppo.submit(self._estimator_update, batch) if novelty and self._beside_ppo else None
-        with timer("ppo"):
-            ppo = ppo_update(
-                self.loss_fn,
-                self.optim,
-                batch,
-                epochs=cfg.ppo_epochs,
-                minibatches=cfg.num_minibatches,
-                max_grad_norm=cfg.max_grad_norm,
-            )
-            logs.update({f"train/{k}": v for k, v in ppo.items()})
-            for norm in self.obs_norms:  # after the update: the batch was collected and trained on with the old ones
-                norm.update(batch.get(K.OBSERVATION))
+        beside = None
+        if cfg.policy == "ppo":  # policy=random (with the premise) trains only the estimator that ranks its states
+            with timer("gae"):
+                logs.update(advantage_logs(self.gae(batch), self.beta))
+            # novelty_concurrent: the estimator's update starts now, beside PPO's; they share no state (PPO reads the
+            # batch's rewards and the policy, the update a copy of the visited states and the estimator)
+            beside = self._beside_ppo.submit(self._estimator_update, batch) if novelty and self._beside_ppo else None
+            with timer("ppo"):
+                ppo = ppo_update(
+                    self.loss_fn,
+                    self.optim,
+                    batch,
+                    epochs=cfg.ppo_epochs,
+                    minibatches=cfg.num_minibatches,
+                    max_grad_norm=cfg.max_grad_norm,
+                )
+                logs.update({f"train/{k}": v for k, v in ppo.items()})
+                for (
+                    norm
+                ) in self.obs_norms:  # after the update: the batch was collected and trained on with the old ones
+                    norm.update(batch.get(K.OBSERVATION))
         if novelty:  # estimator update on the visited states (Algorithm 1, lines 11-17)
             est_logs, seconds = beside.result() if beside is not None else self._estimator_update(batch)
             timer.add("estimator", seconds)  # beside PPO: the update's own time, not the wait for it
@@ -315,8 +322,9 @@ class AdventurerTrainer:
         if self.embedding is not None:
             with timer("embedding"):
                 logs.update({f"episodic/{k}": v for k, v in self._embedding_update(batch).items()})
-        with timer("sync"):
-            self.collector.update_policy_weights_()
+        if cfg.policy == "ppo":  # policy=random runs on collector=single, whose envs score with this estimator
+            with timer("sync"):
+                self.collector.update_policy_weights_()
         return logs
 
     def _estimator_update(self, batch: TensorDictBase) -> tuple[dict[str, float], float]:
@@ -373,7 +381,7 @@ class AdventurerTrainer:
                         logs: dict[str, float] = self.metrics(batch)
                     if self.iteration == 0 and self.warmup:
                         logs["time/warmup_frames"] = float(self.warmup)
-                    if cfg.policy == "ppo":  # policy=random, the benchmark's floor, trains nothing
+                    if cfg.policy == "ppo" or self.novelty:  # policy=random without the premise trains nothing
                         logs.update(self.learn(batch))
                     self.frames, self.iteration = self.frames + batch.numel(), self.iteration + 1
                     sps_frames += batch.numel()
