@@ -62,6 +62,8 @@ METHODS = {
     # the premise's control: a uniform-random policy started from the BiGAN's most novel states, which it trains
     # only to rank them (what the premise buys without a learned policy)
     "random_reset": ["policy=random", "novelty=bigan", "resettable=true"],
+    # ... and the memory's states drawn uniformly from the epoch's instead (the estimator's ranking left out)
+    "random_reset_uniform": ["policy=random", "novelty=bigan", "resettable=true", "memory_ranking=uniform"],
     "ppo": ["novelty=none"],
     "ppo_rnd": ["novelty=rnd"],
     "adventurer": ["novelty=bigan"],
@@ -133,6 +135,7 @@ ARM_KEYS = frozenset(
         "resettable",
         "memory_size",
         "memory_weighting",
+        "memory_ranking",
         "memory_probability",
         "memory_share_rule",
         "episodic",

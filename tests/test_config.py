@@ -48,6 +48,21 @@ VALIDATE_CASES = [
         r"policy=random with the premise .* collector=multi .*: set collector=single",
     ),
     (
+        "memory_ranking_alone",
+        ["memory_ranking=uniform"],
+        r"memory_ranking is a resettable=true key: set resettable=true",
+    ),
+    (
+        "memory_ranking_weighting",
+        ["resettable=true", "memory_ranking=uniform", "memory_weighting=novelty"],
+        r"memory_ranking=uniform keeps random draws there: set memory_weighting=uniform",
+    ),
+    (
+        "memory_ranking_new_states",
+        ["resettable=true", "memory_ranking=uniform", "memory_probability=auto", "memory_share_rule=new_states"],
+        r"memory_share_rule=new_states compares novelty .*: set another memory_share_rule",
+    ),
+    (
         "random_policy_episodic",
         ["policy=random", "resettable=true", "episodic=product"],
         r"episodic=product shapes the policy's reward, and policy=random learns none: set episodic=none",

@@ -404,11 +404,13 @@ def test_resettable_recipe_starts_episodes_from_memory(env, collector, probabili
     assert (out / "csv" / "scalars" / "novelty" / "memory_max.csv").is_file()
 
 
-def test_random_policy_with_the_premise_trains_only_the_estimator(tmp_path):
+@pytest.mark.parametrize("ranking", ["novelty", "uniform"])
+def test_random_policy_with_the_premise_trains_only_the_estimator(ranking, tmp_path):
     """policy=random + resettable=true: the control for the premise. Episodes start from the memory, the estimator
     that ranks its states trains on every batch, and the policy stays as it was built (one batch or two: the
     same actor, a different estimator); no PPO loss is logged."""
     args = ("env=fetch_pick_and_place", "policy=random", "resettable=true", "memory_size=4", "max_episode_steps=10")
+    args = (*args, f"memory_ranking={ranking}")
     one = _run(tmp_path / "one", *args, "total_frames=64")
     two = _run(tmp_path / "two", *args, "total_frames=128")
     cfg = json.loads((two / "config.json").read_text())

@@ -109,6 +109,7 @@ def make_worker_env(
     novelty: NoveltyTransform | None = None,
     memory_size: int | None = None,
     memory_weighting: str = "uniform",
+    memory_ranking: str = "novelty",
     epoch_length: int | None = None,
     memory_probability: float | str = 1.0,
     memory_share_rule: str = "goal_learned",
@@ -118,7 +119,7 @@ def make_worker_env(
     with ``env_kwargs``, seeds from ``seed + 1000 * worker``, always with a batch
     dim), scoring their novelty in the env with ``novelty``; with
     ``memory_size`` (K), the resettable premise after it: a
-    :class:`NoveltyMemory` of this worker whose epoch is ``epoch_length`` steps
+    :class:`NoveltyMemory` of this worker (ranking states by ``memory_ranking``) whose epoch is ``epoch_length`` steps
     (one collector batch of the worker), in a :class:`ResetToNovelState` over
     :class:`~torchrl_adventurer.envs.EnvSnapshot` that starts a reset from
     memory with probability ``memory_probability`` (``"auto"``: an
@@ -141,7 +142,13 @@ def make_worker_env(
         share = AdaptiveResetShare(rule=memory_share_rule) if memory_probability == "auto" else memory_probability
         env.append_transform(
             ResetToNovelState(
-                NoveltyMemory(memory_size, weighting=memory_weighting, epoch_length=epoch_length, seed=seed + worker),
+                NoveltyMemory(
+                    memory_size,
+                    weighting=memory_weighting,
+                    ranking=memory_ranking,
+                    epoch_length=epoch_length,
+                    seed=seed + worker,
+                ),
                 probability=share,
             )
         )

@@ -53,6 +53,7 @@ GROUPS = {
         "resettable",
         "memory_size",
         "memory_weighting",
+        "memory_ranking",
         "memory_probability",
         "memory_share_rule",
     ),
@@ -233,6 +234,11 @@ class PPOConfig:
     memory_size: int = 64
     """K, states kept per epoch and collector process"""
     memory_weighting: Literal["uniform", "novelty"] = "uniform"
+    memory_ranking: Literal["novelty", "uniform"] = "novelty"
+    """what ranks a visited state for the memory: ``novelty``, the estimator's (Appendix A); ``uniform``, a
+    random draw per state, so the memory keeps K states drawn uniformly from the epoch's (the control that
+    tells the estimator's ranking from restoring any visited state; the logged memory novelty is then those
+    draws)"""
     memory_probability: float | Literal["auto"] = 1.0
     """chance that a reset starts from a memory state (from the second epoch on); ``auto``: a share that
     adapts each epoch, within [0.1, 0.9] (``goal_learned``: 1 until it switches), by ``memory_share_rule``
@@ -404,6 +410,22 @@ class PPOConfig:
         if self.novelty_concurrent and self.novelty == "none":
             errs.append(
                 "novelty_concurrent=true runs the estimator's update beside PPO's: set novelty=... (none has none)"
+            )
+        if not self.resettable and self.memory_ranking != "novelty":
+            errs.append("memory_ranking is a resettable=true key: set resettable=true")
+        if self.memory_ranking == "uniform" and self.memory_weighting == "novelty":
+            errs.append(
+                "memory_weighting=novelty samples by the memory's values, and memory_ranking=uniform keeps random "
+                "draws there: set memory_weighting=uniform"
+            )
+        if (
+            self.memory_ranking == "uniform"
+            and self.memory_probability == "auto"
+            and self.memory_share_rule == "new_states"
+        ):
+            errs.append(
+                "memory_share_rule=new_states compares novelty with the memory's lowest value, and "
+                "memory_ranking=uniform keeps random draws there: set another memory_share_rule"
             )
         if not self.resettable and self.memory_probability != 1.0:
             errs.append("memory_probability is a resettable=true key: set resettable=true")

@@ -35,7 +35,12 @@ def _label(run_dir: Path) -> str:
     if cfg.is_file():
         c = json.loads(cfg.read_text())
         if c.get("policy") == "random":  # with the premise, its memory ranked by the estimator's novelty
-            premise = f" / resettable ({c.get('novelty', '?')} ranks the memory)" if c.get("resettable") else ""
+            ranks = (
+                "memory drawn uniformly"
+                if c.get("memory_ranking") == "uniform"
+                else f"{c.get('novelty')} ranks the memory"
+            )
+            premise = f" / resettable ({ranks})" if c.get("resettable") else ""
             return f"{c.get('env', '?')} / random policy{premise}"
         novelty = c.get("novelty", "?")
         resets = ""
@@ -49,6 +54,8 @@ def _label(run_dir: Path) -> str:
             resets = " / resettable" + (
                 "" if p == 1.0 else f", adaptive share of resets{rule}" if p == "auto" else f", {p:g} of resets"
             )
+            if c.get("memory_ranking") == "uniform":
+                resets += ", memory drawn uniformly"
         bonus = "ppo" if novelty == "none" else f"ppo + {novelty}"
         if "+" in novelty and (c.get("novelty_kwargs") or {}).get("standardize") == "scale":
             bonus += " (scaled)"

@@ -149,11 +149,33 @@ def test_memory_keeps_the_true_top_k_and_rotates():
         NoveltyMemory(3).sample()
 
 
-def _resettable_fetch(**kwargs) -> tuple[TransformedEnv, NoveltyMemory]:
+def test_a_uniformly_ranked_memory_keeps_a_uniform_draw_of_what_it_was_offered():
+    """ranking="uniform" (the control for the estimator's ranking): each offered state gets a draw from the
+    memory's own RNG, so the K kept are a uniform sample of the epoch's states, not its K most novel."""
+    stream = [(i / 1000, i) for i in range(1000)]  # novelty rises with the index: the top 10 are 990-999
+    kept = []
+    for seed in range(20):
+        mem = NoveltyMemory(10, ranking="uniform", seed=seed)
+        for b, i in stream:
+            mem.add(mem.priority(b), i)
+        mem.rotate()
+        kept += [i for _, i in mem.previous_items()]
+        assert all(0.0 <= v < 1.0 for v, _ in mem.previous_items())  # the values kept are the draws
+    assert len(set(kept)) > 150 and 400 < sum(kept) / len(kept) < 600  # 200 draws of 0-999: mean 499.5, sd 20
+    again, rng = NoveltyMemory(10, ranking="uniform", seed=0), random.Random(0)
+    assert [again.priority(0.5) for _ in range(3)] == [rng.random() for _ in range(3)]  # its own seeded RNG
+    assert NoveltyMemory(10).priority(0.25) == 0.25  # Appendix A: the novelty itself
+    with pytest.raises(ValueError, match="ranking must be 'novelty' or 'uniform', got 'top'"):
+        NoveltyMemory(10, ranking="top")
+    with pytest.raises(ValueError, match="ranking='uniform' keeps random draws: set weighting='uniform'"):
+        NoveltyMemory(10, ranking="uniform", weighting="novelty")
+
+
+def _resettable_fetch(ranking: str = "novelty", **kwargs) -> tuple[TransformedEnv, NoveltyMemory]:
     """Fetch with a small BiGAN and a 5-state memory whose epoch is 60 steps."""
     env = make_single_env("fetch_pick_and_place", seed=0)
     est = make_estimator("bigan", tuple(env.observation_spec["observation"].shape), hidden=16, latent_dim=4)
-    mem = NoveltyMemory(5, epoch_length=60, seed=0)
+    mem = NoveltyMemory(5, ranking=ranking, epoch_length=60, seed=0)
     return TransformedEnv(env, Compose(EnvSnapshot(), NoveltyTransform(est), ResetToNovelState(mem, **kwargs))), mem
 
 
@@ -165,8 +187,9 @@ def _kept_observations(mem: NoveltyMemory) -> list[torch.Tensor]:
     ]
 
 
-def test_from_epoch_one_resets_start_from_memory_states():
-    env, mem = _resettable_fetch()
+@pytest.mark.parametrize("ranking", ["novelty", "uniform"])
+def test_from_epoch_one_resets_start_from_memory_states(ranking):
+    env, mem = _resettable_fetch(ranking)
     check_env_specs(env)  # (its rollout also feeds the memory)
     mem.rotate(), mem.rotate()  # start clean: first epoch
     epoch0 = env.rollout(60, break_when_any_done=False)
@@ -174,10 +197,14 @@ def test_from_epoch_one_resets_start_from_memory_states():
     assert "env_state" not in epoch0.keys(True) and ("next", "env_state") not in epoch0.keys(True)  # not stored
     assert mem.previous_size == 5  # rotated after 60 steps
     kept_obs = _kept_observations(mem)
+    kept_values = [v for v, _ in mem.previous_items()]
     for _ in range(3):
         td = env.reset()
         assert td["reset_from_memory"].all()
         assert any(torch.equal(td["observation"], o) for o in kept_obs)
+        # the novelty written at a restore: the stored one (Appendix A), or the estimator's score of the restored
+        # state when the memory kept random draws
+        assert (float(td["novelty"]) in kept_values) == (ranking == "novelty")
 
 
 @pytest.mark.parametrize("probability", [0.0, 0.5])

@@ -49,6 +49,12 @@ class NoveltyMemory:
 
     Keyword Args:
         weighting: ``"uniform"`` or ``"novelty"``. Default: ``"uniform"``.
+        ranking: what :meth:`priority` ranks a state by: ``"novelty"`` (Appendix
+            A), or ``"uniform"``, a draw from this memory's RNG per state, so
+            that the memory keeps K states drawn uniformly from those offered
+            (the control that tells the estimator's ranking from restoring any
+            visited state; the values kept, and :meth:`stats`, are then the
+            draws). Default: ``"novelty"``.
         epoch_length: if set, :meth:`tick` rotates after this many steps
             (e.g. the steps of one collector batch of a worker); else rotate
             explicitly.
@@ -69,6 +75,7 @@ class NoveltyMemory:
         capacity: int,
         *,
         weighting: Literal["uniform", "novelty"] = "uniform",
+        ranking: Literal["novelty", "uniform"] = "novelty",
         epoch_length: int | None = None,
         seed: int | None = None,
     ):
@@ -76,10 +83,18 @@ class NoveltyMemory:
             raise ValueError(f"capacity must be positive, got {capacity}")
         if weighting not in ("uniform", "novelty"):
             raise ValueError(f"weighting must be 'uniform' or 'novelty', got {weighting!r}")
+        if ranking not in ("novelty", "uniform"):
+            raise ValueError(f"ranking must be 'novelty' or 'uniform', got {ranking!r}")
+        if ranking == "uniform" and weighting == "novelty":
+            raise ValueError(
+                "weighting='novelty' samples by the values kept, and ranking='uniform' keeps random draws: "
+                "set weighting='uniform'"
+            )
         if epoch_length is not None and epoch_length <= 0:
             raise ValueError(f"epoch_length must be positive or None, got {epoch_length}")
         self.capacity = capacity
         self.weighting = weighting
+        self.ranking = ranking
         self.epoch_length = epoch_length
         self.seed = seed
         self._rng = random.Random(seed)
@@ -96,6 +111,10 @@ class NoveltyMemory:
     @property
     def previous_size(self) -> int:
         return len(self._previous)
+
+    def priority(self, novelty: float) -> float:
+        """What a state of this novelty is ranked by: the novelty, or (``ranking="uniform"``) a fresh draw."""
+        return float(novelty) if self.ranking == "novelty" else self._rng.random()
 
     def would_enter(self, novelty: float) -> bool:
         return len(self._current) < self.capacity or novelty > self._current[0][0]
@@ -566,7 +585,9 @@ class ResetToNovelState(Transform):
     * ``_reset``: for each env being reset, once the previous epoch's memory is
       non-empty, asks (with probability ``probability``) for a sampled state
       instead of the env's initial state, and writes that state's stored
-      novelty; in the first epoch it is a plain reset. A restored state starts
+      novelty (with the memory's ``ranking="uniform"``, it keeps the
+      estimator's score of the restored state); in the first epoch it is a
+      plain reset. A restored state starts
       a new episode with the full step cap.
 
     * **Delayed admission.** A candidate state (one novel enough to enter)
@@ -716,8 +737,9 @@ class ResetToNovelState(Transform):
                 self.dropped_near_death += len(pending)
                 pending.clear()
                 continue
-            if self.memory.would_enter(b) and not done[i]:
-                pending.append((self.admit_delay, b, states[i].clone()))
+            rank = self.memory.priority(b) if not done[i] else b  # a draw only for a state that may enter
+            if self.memory.would_enter(rank) and not done[i]:
+                pending.append((self.admit_delay, rank, states[i].clone()))
             self._admit(pending, due_only=not done[i])  # a truncated episode ended without a death
         self.memory.tick(n)
         if self.share is not None and self.memory.epochs != epochs:
@@ -771,7 +793,7 @@ class ResetToNovelState(Transform):
         for i in range(n):
             if mask[i]:
                 flags[i] = i in self._requested
-                if i in self._requested:
+                if i in self._requested and self.memory.ranking == "novelty":  # (uniform: it kept a draw)
                     novelty[i] = self._requested[i]
         self._requested = {}
         lives = tensordict_reset.get(self.lives_key, None)

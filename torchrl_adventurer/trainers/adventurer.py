@@ -244,6 +244,7 @@ class AdventurerTrainer:
             dict(
                 memory_size=cfg.memory_size,
                 memory_weighting=cfg.memory_weighting,
+                memory_ranking=cfg.memory_ranking,
                 memory_probability=cfg.memory_probability,
                 memory_share_rule=cfg.memory_share_rule,
                 epoch_length=per_worker * cfg.rollout_steps,
