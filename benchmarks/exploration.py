@@ -113,6 +113,16 @@ METHODS = {
         "memory_probability=auto",
         "memory_share_rule=goal_learned",
     ],
+    # goal_learned with five times the entropy bonus (0.05): on Montezuma a random policy from the premise's states
+    # covers more than PPO's (random_reset), so this keeps PPO's policy nearer to uniform where it has nothing to
+    # exploit; does it keep MiniGrid's solution from the start?
+    "adventurer_reset_learned_entropy": [
+        "novelty=bigan",
+        "resettable=true",
+        "memory_probability=auto",
+        "memory_share_rule=goal_learned",
+        "entropy_coef=0.05",
+    ],
     # one estimator of the BiGAN and RND, their standardised scores averaged
     "ensemble": ["novelty=bigan+rnd"],
     # ... over their running std without centring: non-negative, where the z-scores pay most steps a negative reward
@@ -143,6 +153,7 @@ ARM_KEYS = frozenset(
         "episodic_embedding",
         "intrinsic_norm",
         "beta",
+        "entropy_coef",
     }
 )
 RUN_KEYS = frozenset(

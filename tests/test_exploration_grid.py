@@ -27,6 +27,9 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "adventurer_episodic_reset_learned": (
         "multiroom / ppo + bigan x episodic / resettable, adaptive share of resets (goal learned)"
     ),
+    "adventurer_reset_learned_entropy": (
+        "multiroom / ppo + bigan, entropy 0.05 / resettable, adaptive share of resets (goal learned)"
+    ),
     "ensemble": "multiroom / ppo + bigan+rnd",
     "ensemble_scale": "multiroom / ppo + bigan+rnd (scaled)",
     "adventurer_eq5": "multiroom / ppo + bigan (Eq. 5)",

@@ -30,6 +30,16 @@ def read_scalar(run_dir: str | Path, metric: str, max_frames: int | None = None)
     return out if max_frames is None else out[out[:, 0] <= max_frames]
 
 
+def _task_ppo(c: dict) -> dict:
+    """The PPO settings of a run config's task (empty for a task this version does not know)."""
+    from .envs.factory import task_spec
+
+    try:
+        return task_spec(c.get("env", ""), minigrid_obs=c.get("minigrid_obs", "pixels")).ppo
+    except (KeyError, ValueError):
+        return {}
+
+
 def _label(run_dir: Path) -> str:
     cfg = run_dir / "config.json"
     if cfg.is_file():
@@ -67,6 +77,8 @@ def _label(run_dir: Path) -> str:
             bonus += " (Eq. 5)"
         if novelty != "none" and c.get("beta", 0.3) != 0.3:
             bonus += f", beta {c['beta']:g}"
+        if c.get("entropy_coef") is not None and c["entropy_coef"] != _task_ppo(c).get("entropy_coef"):
+            bonus += f", entropy {c['entropy_coef']:g}"  # an arm that changes it (the task's own is not named)
         return f"{c.get('env', '?')} / " + bonus + resets
     return run_dir.name
 
