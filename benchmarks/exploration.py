@@ -62,6 +62,8 @@ METHODS = {
     # the premise's control: a uniform-random policy started from the BiGAN's most novel states, which it trains
     # only to rank them (what the premise buys without a learned policy)
     "random_reset": ["policy=random", "novelty=bigan", "resettable=true"],
+    # ... with RND ranking the memory instead of the BiGAN: the two estimators compared in the premise alone
+    "random_reset_rnd": ["policy=random", "novelty=rnd", "resettable=true"],
     # ... and the memory's states drawn uniformly from the epoch's instead (the estimator's ranking left out)
     "random_reset_uniform": ["policy=random", "novelty=bigan", "resettable=true", "memory_ranking=uniform"],
     "ppo": ["novelty=none"],

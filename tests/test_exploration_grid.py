@@ -11,6 +11,7 @@ from conftest import load_script
 LABELS = {  # what the curves call each arm (env / estimator / resettable, or the random policy)
     "random": "multiroom / random policy",
     "random_reset": "multiroom / random policy / resettable (bigan ranks the memory)",
+    "random_reset_rnd": "multiroom / random policy / resettable (rnd ranks the memory)",
     "random_reset_uniform": "multiroom / random policy / resettable (memory drawn uniformly)",
     "ppo": "multiroom / ppo",
     "ppo_rnd": "multiroom / ppo + rnd",
