@@ -505,15 +505,22 @@ def frames_to_success(runs: dict[Path, int], level: float, at: int | None = None
 
 
 def aggregate(
-    root: Path, env: str, at: int | None = None, folder: str | None = None, *, success_level: float | None = None
+    root: Path,
+    env: str,
+    at: int | None = None,
+    folder: str | None = None,
+    *,
+    success_level: float | None = None,
+    methods: list[str] | None = None,
 ) -> dict:
-    """IQM and 95 % bootstrap CI over seeds of each method's final metrics; with
+    """IQM and 95 % bootstrap CI over seeds of each method's final metrics (of
+    ``methods``, default every one with runs); with
     ``at``, read every run as it stood at ``at`` frames and leave out the runs
     that have not got that far (listed under "incomplete"). ``success_level``
     adds :func:`frames_to_success` at that level (``first_success_above``)."""
 
     res: dict = {}
-    for method in METHODS:
+    for method in methods or METHODS:
         runs, incomplete = _runs_at(root, folder or env, method, at)
         if not runs and not incomplete:
             continue
@@ -538,7 +545,13 @@ def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("command", choices=["run", "aggregate", "evaluate"])
     p.add_argument("--env", default="montezuma")
-    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        default=list(METHODS),
+        choices=list(METHODS),
+        help="the arms to run, evaluate or aggregate (default: all; aggregate: the table and curves of these alone)",
+    )
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--frames", type=int, default=500_000)
     p.add_argument("--root", default="runs/exploration")
@@ -603,14 +616,14 @@ def main(argv: list[str] | None = None) -> dict:
             episodes_per_env=args.episodes_per_env,
             num_envs=args.eval_envs,
         )
-    res = aggregate(root, args.env, args.at_frames, args.tag, success_level=args.success_level)
+    res = aggregate(root, args.env, args.at_frames, args.tag, success_level=args.success_level, methods=args.methods)
     out = Path(args.out or root / f"{args.env}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))
     from torchrl_adventurer.metrics import DIAGNOSTICS
     from torchrl_adventurer.plotting import plot_runs, read_scalar
 
-    runs = [r for m in METHODS for r in _runs_at(root, args.tag or args.env, m, args.at_frames)[0]]
+    runs = [r for m in args.methods for r in _runs_at(root, args.tag or args.env, m, args.at_frames)[0]]
     shown = [
         m for m in (*final_metrics(args.env), *DIAGNOSTICS) if any(len(read_scalar(r, m, args.at_frames)) for r in runs)
     ]

@@ -221,6 +221,12 @@ def test_the_grid_runs_on_minigrid_and_aggregates(tmp_path, capsys, monkeypatch)
             assert evaluated[method][metric]["per_seed"] == [pytest.approx(e[metric])], (method, metric)
         assert {k: v for k, v in evaluated[method].items() if k not in mod.START_EVAL} == res[method], method
     assert "eval/start_success" in capsys.readouterr().out
+    # --methods: the aggregate and its curves of those arms alone (a figure of a few arms out of a grid's many)
+    some = tmp_path / "some.json"
+    picked = mod.main(
+        ["aggregate", "--env", "multiroom", "--root", str(tmp_path), "--out", str(some), "--methods", RUN[0]]
+    )
+    assert list(picked) == [RUN[0]] and picked[RUN[0]] == evaluated[RUN[0]] and some.with_suffix(".png").is_file()
 
 
 def test_first_episodes_takes_each_envs_first_episodes(capsys):
