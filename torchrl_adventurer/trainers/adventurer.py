@@ -312,9 +312,8 @@ class AdventurerTrainer:
                     max_grad_norm=cfg.max_grad_norm,
                 )
                 logs.update({f"train/{k}": v for k, v in ppo.items()})
-                for (
-                    norm
-                ) in self.obs_norms:  # after the update: the batch was collected and trained on with the old ones
+                # after the update: the batch was collected and trained on with the old ones
+                for norm in self.obs_norms:
                     norm.update(batch.get(K.OBSERVATION))
         if novelty:  # estimator update on the visited states (Algorithm 1, lines 11-17)
             est_logs, seconds = beside.result() if beside is not None else self._estimator_update(batch)
