@@ -737,8 +737,8 @@ class ResetToNovelState(Transform):
                 self.dropped_near_death += len(pending)
                 pending.clear()
                 continue
-            rank = self.memory.priority(b) if not done[i] else b  # a draw only for a state that may enter
-            if self.memory.would_enter(rank) and not done[i]:
+            # ranked by its novelty, or by a draw (memory_ranking=uniform) taken only for a state that may enter
+            if not done[i] and self.memory.would_enter(rank := self.memory.priority(b)):
                 pending.append((self.admit_delay, rank, states[i].clone()))
             self._admit(pending, due_only=not done[i])  # a truncated episode ended without a death
         self.memory.tick(n)
