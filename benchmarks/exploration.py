@@ -125,6 +125,17 @@ METHODS = {
         "memory_share_rule=goal_learned",
         "entropy_coef=0.05",
     ],
+    # goal_learned with the intrinsic return stopped at episode ends: under the premise an episode's end restores a
+    # state of the memory, the most novel of the last epoch, so a non-episodic intrinsic return (RND's, the default)
+    # pays the agent to end its episodes (on Montezuma, PPO's episodes under the premise lasted 50-84 steps, a
+    # random policy's from the same kind of memory 185-577)
+    "adventurer_reset_learned_int_episodic": [
+        "novelty=bigan",
+        "resettable=true",
+        "memory_probability=auto",
+        "memory_share_rule=goal_learned",
+        "episodic_intrinsic=true",
+    ],
     # one estimator of the BiGAN and RND, their standardised scores averaged
     "ensemble": ["novelty=bigan+rnd"],
     # ... over their running std without centring: non-negative, where the z-scores pay most steps a negative reward
@@ -156,6 +167,7 @@ ARM_KEYS = frozenset(
         "intrinsic_norm",
         "beta",
         "entropy_coef",
+        "episodic_intrinsic",
     }
 )
 RUN_KEYS = frozenset(

@@ -183,6 +183,9 @@ class PPOConfig:
     """weight of the intrinsic advantage (the paper)"""
     gamma_int: float = 0.99
     episodic_intrinsic: bool = False
+    """true: the intrinsic return stops at episode ends, as the extrinsic one does; false (RND's): it runs on
+    across them. With ``resettable=true`` an end restores one of the memory's novel states, so a return that runs
+    on pays the agent for ending its episodes"""
     intrinsic_norm: Literal["eq5", "rnd"] = "eq5"
     """``eq5``: the paper's (B - mu(B) + mu(r_e)) / sigma(B) over every step so
     far; ``rnd``: B / running std of the discounted intrinsic return (RND). Any

@@ -79,6 +79,8 @@ def _label(run_dir: Path) -> str:
             bonus += f", beta {c['beta']:g}"
         if c.get("entropy_coef") is not None and c["entropy_coef"] != _task_ppo(c).get("entropy_coef"):
             bonus += f", entropy {c['entropy_coef']:g}"  # an arm that changes it (the task's own is not named)
+        if novelty != "none" and c.get("episodic_intrinsic"):
+            bonus += ", episodic intrinsic return"
         return f"{c.get('env', '?')} / " + bonus + resets
     return run_dir.name
 
