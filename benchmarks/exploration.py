@@ -212,8 +212,16 @@ def exported_metrics(env: str) -> tuple[str, ...]:
     """What :func:`export_run` keeps of a run: what ``aggregate`` and its curves read."""
     from torchrl_adventurer.metrics import DIAGNOSTICS
 
-    # the resettable arms' share of episodes and of steps from the memory: what an adaptive share reacted to
-    return (*final_metrics(env), *DIAGNOSTICS, "time/sps", "train/episodes_from_memory", "train/frames_from_memory")
+    # the resettable arms' share of episodes and of steps from the memory: what an adaptive share reacted to; the
+    # episodes ended per batch: their mean length (steps over episodes), which tells a policy that ends its episodes
+    return (
+        *final_metrics(env),
+        *DIAGNOSTICS,
+        "time/sps",
+        "train/episodes",
+        "train/episodes_from_memory",
+        "train/frames_from_memory",
+    )
 
 
 def export_run(run: Path, dest: Path, env: str) -> Path:

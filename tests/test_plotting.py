@@ -220,6 +220,7 @@ def test_finished_runs_are_exported_and_not_rerun(tmp_path, monkeypatch):
     run = _fake_run(mod.run_dir(tmp_path / "runs", "montezuma", "ppo", 0), [1024, 2048], [3.0, 4.0], novelty="none")
     (run / "csv" / "scalars" / "train" / "loss_critic.csv").write_text("1024,0.5\n")
     (run / "csv" / "scalars" / "train" / "frames_from_memory.csv").write_text("1024,0.0\n2048,0.75\n")
+    (run / "csv" / "scalars" / "train" / "episodes.csv").write_text("2048,3.0\n")
     save_checkpoint({"frames": 2048, "weights": torch.zeros(1000)}, run / "checkpoint.pt")
     export = tmp_path / "export"
     dest = mod.export_run(run, mod.run_dir(export, "montezuma", "ppo", 0), "montezuma")
@@ -228,6 +229,7 @@ def test_finished_runs_are_exported_and_not_rerun(tmp_path, monkeypatch):
         "config.json",
         "csv/scalars/time/sps.csv",
         "csv/scalars/train/binned_cells.csv",
+        "csv/scalars/train/episodes.csv",  # kept: the episodes' mean length
         "csv/scalars/train/frames_from_memory.csv",  # kept: what a resettable arm's share did
         "csv/scalars/train/rooms_visited.csv",
     ]
