@@ -136,6 +136,15 @@ METHODS = {
         "memory_share_rule=goal_learned",
         "episodic_intrinsic=true",
     ],
+    # ... stopped and valued at the last state instead (every end a truncation): a stopped return charges the agent
+    # for every end, the goal's too (on the fixed layout the pilot above stopped reaching it from the memory)
+    "adventurer_reset_learned_int_bootstrap": [
+        "novelty=bigan",
+        "resettable=true",
+        "memory_probability=auto",
+        "memory_share_rule=goal_learned",
+        "episodic_intrinsic=bootstrap",
+    ],
     # one estimator of the BiGAN and RND, their standardised scores averaged
     "ensemble": ["novelty=bigan+rnd"],
     # ... over their running std without centring: non-negative, where the z-scores pay most steps a negative reward

@@ -34,6 +34,10 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "adventurer_reset_learned_int_episodic": (
         "multiroom / ppo + bigan, episodic intrinsic return / resettable, adaptive share of resets (goal learned)"
     ),
+    "adventurer_reset_learned_int_bootstrap": (
+        "multiroom / ppo + bigan, intrinsic return bootstrapped at episode ends / resettable, adaptive share of "
+        "resets (goal learned)"
+    ),
     "ensemble": "multiroom / ppo + bigan+rnd",
     "ensemble_scale": "multiroom / ppo + bigan+rnd (scaled)",
     "adventurer_eq5": "multiroom / ppo + bigan (Eq. 5)",

@@ -182,10 +182,11 @@ class PPOConfig:
     beta: float = 0.3
     """weight of the intrinsic advantage (the paper)"""
     gamma_int: float = 0.99
-    episodic_intrinsic: bool = False
-    """true: the intrinsic return stops at episode ends, as the extrinsic one does; false (RND's): it runs on
-    across them. With ``resettable=true`` an end restores one of the memory's novel states, so a return that runs
-    on pays the agent for ending its episodes"""
+    episodic_intrinsic: bool | Literal["bootstrap"] = False
+    """what the intrinsic return does at an episode end: false (RND's): it runs on across it; true: it stops, as
+    the extrinsic one does; ``bootstrap``: it stops and takes the value of the episode's last state, as at a
+    truncation. With ``resettable=true`` an end restores one of the memory's novel states, so a return that runs on
+    pays the agent for ending its episodes, and one that stops charges it for them"""
     intrinsic_norm: Literal["eq5", "rnd"] = "eq5"
     """``eq5``: the paper's (B - mu(B) + mu(r_e)) / sigma(B) over every step so
     far; ``rnd``: B / running std of the discounted intrinsic return (RND). Any

@@ -80,7 +80,11 @@ def _label(run_dir: Path) -> str:
         if c.get("entropy_coef") is not None and c["entropy_coef"] != _task_ppo(c).get("entropy_coef"):
             bonus += f", entropy {c['entropy_coef']:g}"  # an arm that changes it (the task's own is not named)
         if novelty != "none" and c.get("episodic_intrinsic"):
-            bonus += ", episodic intrinsic return"
+            bonus += (
+                ", intrinsic return bootstrapped at episode ends"
+                if c["episodic_intrinsic"] == "bootstrap"
+                else ", episodic intrinsic return"
+            )
         return f"{c.get('env', '?')} / " + bonus + resets
     return run_dir.name
 

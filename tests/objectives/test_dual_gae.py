@@ -55,6 +55,32 @@ def test_episodic_intrinsic_option_stops_at_episode_ends():
     torch.testing.assert_close(out["advantage_int"].squeeze(-1), adv_i)
 
 
+@pytest.mark.parametrize(
+    "mode, expected",
+    [
+        # gamma 0.5, lambda 1, r_int = 1 each step, V_int = 0, V_int(next) = 4 at the step that ends the episode
+        (False, [2.75, 3.5, 1.0]),  # carried on: the end's step takes 0.5 * 4 and the next episode's A (1)
+        (True, [1.5, 1.0, 1.0]),  # stopped like the extrinsic stream: a terminated end is worth nothing after it
+        ("bootstrap", [2.5, 3.0, 1.0]),  # stopped, valued by V_int of its last state: 1 + 0.5 * 4, nothing carried
+    ],
+)
+def test_the_intrinsic_stream_at_an_episode_end(mode, expected):
+    one = torch.ones(1, 3, 1)
+    zero = torch.zeros(1, 3, 1)
+    nvi = torch.tensor([0.0, 4.0, 0.0]).view(1, 3, 1)
+    end = torch.tensor([False, True, False]).view(1, 3, 1)
+    out = dual_gae(zero, one, zero, zero, zero, nvi, end, end, gamma_int=0.5, lmbda=1.0, episodic_intrinsic=mode)
+    torch.testing.assert_close(out["advantage_int"].flatten(), torch.tensor(expected))
+
+
+def test_an_unknown_episodic_intrinsic_mode_is_refused():
+    z = torch.zeros(1, 2, 1)
+    with pytest.raises(ValueError, match="episodic_intrinsic must be one of"):
+        dual_gae(z, z, z, z, z, z, z.bool(), z.bool(), episodic_intrinsic="stop")
+    with pytest.raises(ValueError, match="episodic_intrinsic must be one of"):
+        DualGAE(None, episodic_intrinsic="stop")
+
+
 def test_keyed_module_runs_value_network_and_feeds_clip_ppo_loss():
     from tensordict.nn import NormalParamExtractor, TensorDictModule
     from torchrl.modules import ProbabilisticActor, TanhNormal

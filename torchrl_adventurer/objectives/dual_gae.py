@@ -17,7 +17,11 @@ from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from .. import keys as K
 
-__all__ = ["dual_gae", "DualGAE"]
+__all__ = ["dual_gae", "DualGAE", "EPISODIC_INTRINSIC"]
+
+#: what the intrinsic stream does at an episode end: carry on across it (RND's), stop like the extrinsic one, or stop
+#: and bootstrap from the last state's value at every end
+EPISODIC_INTRINSIC = (False, True, "bootstrap")
 
 
 def dual_gae(
@@ -34,7 +38,7 @@ def dual_gae(
     gamma_int: float = 0.99,
     lmbda: float = 0.95,
     beta: float = 0.3,
-    episodic_intrinsic: bool = False,
+    episodic_intrinsic: bool | str = False,
     time_dim: int = -2,
 ) -> dict[str, torch.Tensor]:
     """Pure two-stream GAE over tensors shaped ``[*batch, T, 1]`` (time at ``time_dim``).
@@ -44,15 +48,23 @@ def dual_gae(
     The intrinsic stream is non-episodic by default, as in RND: it neither stops
     nor stops bootstrapping at episode ends, since novelty does not end with a
     game over. ``episodic_intrinsic=True`` treats it like the extrinsic stream.
+    ``episodic_intrinsic="bootstrap"`` stops it at every episode end and
+    bootstraps from the last ``next`` value there, as at a truncation: an end is
+    then neither paid with the next episode's intrinsic return (which a restored
+    start makes large) nor charged with the loss of all that would follow it.
 
     Returns ``advantage`` (= A_e + beta * A_i), ``advantage_ext``,
     ``advantage_int``, ``value_target_ext`` and ``value_target_int``.
     """
+    if episodic_intrinsic not in EPISODIC_INTRINSIC:
+        raise ValueError(f"episodic_intrinsic must be one of {EPISODIC_INTRINSIC}, got {episodic_intrinsic!r}")
     done, terminated = done.bool(), terminated.bool()
     adv_e, vt_e = generalized_advantage_estimate(
         gamma_ext, lmbda, value_ext, next_value_ext, reward_ext, done, terminated, time_dim=time_dim
     )
-    if episodic_intrinsic:
+    if episodic_intrinsic == "bootstrap":  # every end a truncation: cut, valued by V_int of its last state
+        done_i, term_i = done, torch.zeros_like(done)
+    elif episodic_intrinsic:
         done_i, term_i = done, terminated
     else:
         done_i = term_i = torch.zeros_like(done)
@@ -116,7 +128,10 @@ class DualGAE(ValueEstimatorBase):
         beta (float): weight of the intrinsic advantage; with
             ``ClipPPOLoss(normalize_advantage=True)`` only the ratio of the two
             streams matters. Default: 0.3 (the paper).
-        episodic_intrinsic (bool): stop the intrinsic stream at episode ends. Default: False.
+        episodic_intrinsic (bool or "bootstrap"): stop the intrinsic stream at episode
+            ends (``True``: as the extrinsic one; ``"bootstrap"``: at every end
+            bootstrapping from the last ``next`` value, as at a truncation).
+            Default: False (it runs on across them, as in RND).
         shifted (bool): reuse V(state) of step t + 1 as V(next state) of step t
             while the episode goes on, running ``value_network`` on ``"next"``
             only at episode ends and the last step (about half the work; right
@@ -172,7 +187,7 @@ class DualGAE(ValueEstimatorBase):
         gamma_int: float = 0.99,
         lmbda: float = 0.95,
         beta: float = 0.3,
-        episodic_intrinsic: bool = False,
+        episodic_intrinsic: bool | str = False,
         shifted: bool = False,
         differentiable: bool = False,
         gamma: float | None = None,
@@ -184,10 +199,12 @@ class DualGAE(ValueEstimatorBase):
                 raise ValueError(f"{name} must lie in [0, 1], got {g}")
         if float(beta) < 0:
             raise ValueError(f"beta must be >= 0, got {beta}")
+        if episodic_intrinsic not in EPISODIC_INTRINSIC:
+            raise ValueError(f"episodic_intrinsic must be one of {EPISODIC_INTRINSIC}, got {episodic_intrinsic!r}")
         super().__init__(value_network=value_network, device=device)
         self.shifted_values = bool(shifted)
         self.differentiable = bool(differentiable)
-        self.episodic_intrinsic = bool(episodic_intrinsic)
+        self.episodic_intrinsic = episodic_intrinsic if episodic_intrinsic == "bootstrap" else bool(episodic_intrinsic)
         for name, v in (("gamma_ext", gamma_ext), ("gamma_int", gamma_int), ("lmbda", lmbda), ("beta", beta)):
             self.register_buffer(name, torch.tensor(float(v), device=self._device))
 
