@@ -127,8 +127,7 @@ METHODS = {
     ],
     # goal_learned with the intrinsic return stopped at episode ends: under the premise an episode's end restores a
     # state of the memory, the most novel of the last epoch, so a non-episodic intrinsic return (RND's, the default)
-    # pays the agent to end its episodes (on Montezuma, PPO's episodes under the premise lasted 50-84 steps, a
-    # random policy's from the same kind of memory 185-577)
+    # pays the agent to end its episodes
     "adventurer_reset_learned_int_episodic": [
         "novelty=bigan",
         "resettable=true",
