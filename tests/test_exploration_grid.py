@@ -32,11 +32,10 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
         "multiroom / ppo + bigan, entropy 0.05 / resettable, adaptive share of resets (goal learned)"
     ),
     "adventurer_reset_learned_int_episodic": (
-        "multiroom / ppo + bigan, episodic intrinsic return / resettable, adaptive share of resets (goal learned)"
+        "multiroom / ppo + bigan, r_i stopped at ends / resettable, adaptive share of resets (goal learned)"
     ),
     "adventurer_reset_learned_int_bootstrap": (
-        "multiroom / ppo + bigan, intrinsic return bootstrapped at episode ends / resettable, adaptive share of "
-        "resets (goal learned)"
+        "multiroom / ppo + bigan, r_i bootstrapped at ends / resettable, adaptive share of resets (goal learned)"
     ),
     "ensemble": "multiroom / ppo + bigan+rnd",
     "ensemble_scale": "multiroom / ppo + bigan+rnd (scaled)",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import textwrap
 from collections import defaultdict
 from pathlib import Path
 
@@ -80,11 +81,8 @@ def _label(run_dir: Path) -> str:
         if c.get("entropy_coef") is not None and c["entropy_coef"] != _task_ppo(c).get("entropy_coef"):
             bonus += f", entropy {c['entropy_coef']:g}"  # an arm that changes it (the task's own is not named)
         if novelty != "none" and c.get("episodic_intrinsic"):
-            bonus += (
-                ", intrinsic return bootstrapped at episode ends"
-                if c["episodic_intrinsic"] == "bootstrap"
-                else ", episodic intrinsic return"
-            )
+            # what the intrinsic return does at an episode end (episodic_intrinsic)
+            bonus += ", r_i bootstrapped at ends" if c["episodic_intrinsic"] == "bootstrap" else ", r_i stopped at ends"
         return f"{c.get('env', '?')} / " + bonus + resets
     return run_dir.name
 
@@ -145,7 +143,9 @@ def plot_runs(
             grid = np.linspace(lo, hi, points) if hi > lo else np.array([lo])
             ys = np.stack([np.interp(grid, c[:, 0], c[:, 1]) for c in curves])
             mean, std = ys.mean(0), ys.std(0)
-            ax.plot(grid, mean, label=f"{label} (n={len(curves)})", color=colours[label])
+            # a long label on two lines, so that a panel's legend stays within the panel
+            text = "\n".join(textwrap.wrap(f"{label} (n={len(curves)})", 80))
+            ax.plot(grid, mean, label=text, color=colours[label])
             ax.fill_between(grid, mean - std, mean + std, alpha=0.25, color=colours[label])
         ax.set_xlabel("frames")
         ax.set_title(metric)
