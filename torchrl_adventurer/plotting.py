@@ -143,8 +143,10 @@ def plot_runs(
             grid = np.linspace(lo, hi, points) if hi > lo else np.array([lo])
             ys = np.stack([np.interp(grid, c[:, 0], c[:, 1]) for c in curves])
             mean, std = ys.mean(0), ys.std(0)
-            # a long label on two lines, so that a panel's legend stays within the panel
-            text = "\n".join(textwrap.wrap(f"{label} (n={len(curves)})", 80))
+            # a long label on two lines, so that a panel's legend stays within the panel (with more than 10 arms
+            # the legend fills the panel's height already: one line each)
+            text = f"{label} (n={len(curves)})"
+            text = text if len(groups) > 10 else "\n".join(textwrap.wrap(text, 80))
             ax.plot(grid, mean, label=text, color=colours[label])
             ax.fill_between(grid, mean - std, mean + std, alpha=0.25, color=colours[label])
         ax.set_xlabel("frames")
