@@ -57,6 +57,10 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
+#: Appendix A's premise until the memory's episodes have learned the goal, then the start's success rate: the
+#: arms built on it add one key each
+GOAL_LEARNED = ("novelty=bigan", "resettable=true", "memory_probability=auto", "memory_share_rule=goal_learned")
+
 METHODS = {
     "random": ["policy=random", "novelty=none"],
     # the premise's control: a uniform-random policy started from the BiGAN's most novel states, which it trains
@@ -100,50 +104,21 @@ METHODS = {
         "memory_share_rule=start_success",
     ],
     # ... or Appendix A's premise until the memory's episodes have learned the goal, then the start's success rate
-    "adventurer_reset_learned": [
-        "novelty=bigan",
-        "resettable=true",
-        "memory_probability=auto",
-        "memory_share_rule=goal_learned",
-    ],
+    "adventurer_reset_learned": [*GOAL_LEARNED],
     # the two robust parts together: E3B's episodic bonus on E(s) (the procedural grids' best arm) under the
     # goal_learned share of resets from memory (Appendix A's premise until the memory's episodes reach the goal)
-    "adventurer_episodic_reset_learned": [
-        "novelty=bigan",
-        "episodic=product",
-        "resettable=true",
-        "memory_probability=auto",
-        "memory_share_rule=goal_learned",
-    ],
+    "adventurer_episodic_reset_learned": [*GOAL_LEARNED, "episodic=product"],
     # goal_learned with five times the entropy bonus (0.05): on Montezuma a random policy from the premise's states
     # covers more than PPO's (random_reset), so this keeps PPO's policy nearer to uniform where it has nothing to
     # exploit; does it keep MiniGrid's solution from the start?
-    "adventurer_reset_learned_entropy": [
-        "novelty=bigan",
-        "resettable=true",
-        "memory_probability=auto",
-        "memory_share_rule=goal_learned",
-        "entropy_coef=0.05",
-    ],
+    "adventurer_reset_learned_entropy": [*GOAL_LEARNED, "entropy_coef=0.05"],
     # goal_learned with the intrinsic return stopped at episode ends: under the premise an episode's end restores a
     # state of the memory, the most novel of the last epoch, so a non-episodic intrinsic return (RND's, the default)
     # pays the agent to end its episodes
-    "adventurer_reset_learned_int_episodic": [
-        "novelty=bigan",
-        "resettable=true",
-        "memory_probability=auto",
-        "memory_share_rule=goal_learned",
-        "episodic_intrinsic=true",
-    ],
+    "adventurer_reset_learned_int_episodic": [*GOAL_LEARNED, "episodic_intrinsic=true"],
     # ... stopped and valued at the last state instead (every end a truncation): a stopped return charges the agent
     # for every end, the goal's too (on the fixed layout the pilot above stopped reaching it from the memory)
-    "adventurer_reset_learned_int_bootstrap": [
-        "novelty=bigan",
-        "resettable=true",
-        "memory_probability=auto",
-        "memory_share_rule=goal_learned",
-        "episodic_intrinsic=bootstrap",
-    ],
+    "adventurer_reset_learned_int_bootstrap": [*GOAL_LEARNED, "episodic_intrinsic=bootstrap"],
     # one estimator of the BiGAN and RND, their standardised scores averaged
     "ensemble": ["novelty=bigan+rnd"],
     # ... over their running std without centring: non-negative, where the z-scores pay most steps a negative reward

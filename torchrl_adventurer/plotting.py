@@ -131,7 +131,8 @@ def plot_runs(
     for ax in axes.flat[len(metrics) :]:
         ax.set_visible(False)
     # one colour per arm in every panel: matplotlib's 10-colour cycle, or tab20's 20 once more arms would repeat one
-    palette = [f"C{i}" for i in range(10)] if len(groups) <= 10 else list(plt.get_cmap("tab20").colors)
+    many_arms = len(groups) > 10
+    palette = list(plt.get_cmap("tab20").colors) if many_arms else [f"C{i}" for i in range(10)]
     colours = {label: palette[i % len(palette)] for i, label in enumerate(sorted(groups))}
     for ax, metric in zip(axes.flat, metrics):
         for label, dirs in sorted(groups.items()):
@@ -146,7 +147,7 @@ def plot_runs(
             # a long label on two lines, so that a panel's legend stays within the panel (with more than 10 arms
             # the legend fills the panel's height already: one line each)
             text = f"{label} (n={len(curves)})"
-            text = text if len(groups) > 10 else "\n".join(textwrap.wrap(text, 80))
+            text = text if many_arms else "\n".join(textwrap.wrap(text, 80))
             ax.plot(grid, mean, label=text, color=colours[label])
             ax.fill_between(grid, mean - std, mean + std, alpha=0.25, color=colours[label])
         ax.set_xlabel("frames")

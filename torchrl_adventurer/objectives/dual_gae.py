@@ -24,6 +24,13 @@ __all__ = ["dual_gae", "DualGAE", "EPISODIC_INTRINSIC"]
 EPISODIC_INTRINSIC = (False, True, "bootstrap")
 
 
+def _intrinsic_end(mode) -> bool | str:
+    """``mode`` as one of :data:`EPISODIC_INTRINSIC` (a truthy or falsy value as a bool); anything else refused."""
+    if mode not in EPISODIC_INTRINSIC:
+        raise ValueError(f"episodic_intrinsic must be one of {EPISODIC_INTRINSIC}, got {mode!r}")
+    return mode if mode == "bootstrap" else bool(mode)
+
+
 def dual_gae(
     reward_ext: torch.Tensor,
     reward_int: torch.Tensor,
@@ -56,8 +63,7 @@ def dual_gae(
     Returns ``advantage`` (= A_e + beta * A_i), ``advantage_ext``,
     ``advantage_int``, ``value_target_ext`` and ``value_target_int``.
     """
-    if episodic_intrinsic not in EPISODIC_INTRINSIC:
-        raise ValueError(f"episodic_intrinsic must be one of {EPISODIC_INTRINSIC}, got {episodic_intrinsic!r}")
+    episodic_intrinsic = _intrinsic_end(episodic_intrinsic)
     done, terminated = done.bool(), terminated.bool()
     adv_e, vt_e = generalized_advantage_estimate(
         gamma_ext, lmbda, value_ext, next_value_ext, reward_ext, done, terminated, time_dim=time_dim
@@ -199,12 +205,11 @@ class DualGAE(ValueEstimatorBase):
                 raise ValueError(f"{name} must lie in [0, 1], got {g}")
         if float(beta) < 0:
             raise ValueError(f"beta must be >= 0, got {beta}")
-        if episodic_intrinsic not in EPISODIC_INTRINSIC:
-            raise ValueError(f"episodic_intrinsic must be one of {EPISODIC_INTRINSIC}, got {episodic_intrinsic!r}")
+        episodic_intrinsic = _intrinsic_end(episodic_intrinsic)  # refused here, before any batch
         super().__init__(value_network=value_network, device=device)
         self.shifted_values = bool(shifted)
         self.differentiable = bool(differentiable)
-        self.episodic_intrinsic = episodic_intrinsic if episodic_intrinsic == "bootstrap" else bool(episodic_intrinsic)
+        self.episodic_intrinsic = episodic_intrinsic
         for name, v in (("gamma_ext", gamma_ext), ("gamma_int", gamma_int), ("lmbda", lmbda), ("beta", beta)):
             self.register_buffer(name, torch.tensor(float(v), device=self._device))
 
