@@ -119,6 +119,16 @@ METHODS = {
     # ... stopped and valued at the last state instead (every end a truncation): a stopped return charges the agent
     # for every end, the goal's too (on the fixed layout the pilot above stopped reaching it from the memory)
     "adventurer_reset_learned_int_bootstrap": [*GOAL_LEARNED, "episodic_intrinsic=bootstrap"],
+    # Go-Explore's split: half the resets from memory, those episodes played at random (the premise's memory
+    # played by a random policy covers more than by PPO: random_reset), PPO trained on the episodes from the env's
+    # start only, its intrinsic return bootstrapped at their ends (they do not run on into a random episode)
+    "adventurer_reset_explore": [
+        "novelty=bigan",
+        "resettable=true",
+        "memory_probability=0.5",
+        "memory_policy=random",
+        "episodic_intrinsic=bootstrap",
+    ],
     # one estimator of the BiGAN and RND, their standardised scores averaged
     "ensemble": ["novelty=bigan+rnd"],
     # ... over their running std without centring: non-negative, where the z-scores pay most steps a negative reward
@@ -144,6 +154,7 @@ ARM_KEYS = frozenset(
         "memory_ranking",
         "memory_probability",
         "memory_share_rule",
+        "memory_policy",
         "episodic",
         "episodic_ridge",
         "episodic_embedding",

@@ -87,6 +87,31 @@ VALIDATE_CASES = [
         ["resettable=true", "memory_share_rule=success_gap"],
         r"memory_share_rule=success_gap sets an adaptive share: set memory_probability=auto",
     ),
+    (
+        "memory_policy_alone",
+        ["memory_policy=random"],
+        r"memory_policy is a resettable=true key: set resettable=true",
+    ),
+    (
+        "memory_policy_random_policy",
+        ["policy=random", "resettable=true", "memory_policy=random"],
+        r"policy=random plays every episode at random already: leave memory_policy=policy",
+    ),
+    (
+        "memory_policy_all_from_memory",
+        ["resettable=true", "memory_policy=random"],
+        r"memory_policy=random trains PPO on .* memory_probability=1.0 .*: set memory_probability below 1",
+    ),
+    (
+        "memory_policy_goal_learned",
+        ["resettable=true", "memory_policy=random", "memory_probability=auto"],
+        r"memory_share_rule=goal_learned starts every one from the memory .*: set a fixed memory_probability",
+    ),
+    (
+        "memory_policy_collector",
+        ["resettable=true", "memory_policy=random", "memory_probability=0.5", "collector=multi"],
+        r"memory_policy=random switches the actions .* collector=multi .*: set collector=single",
+    ),
     # names both keys and neither value (see the report)
     ("eval_every", ["eval_every=-1"], r"eval_every must be >= 0 \(0: no evaluation\), got -1"),
     ("eval_max_steps", ["eval_max_steps=0"], r"eval_max_steps must be positive, got 0"),

@@ -37,6 +37,10 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "adventurer_reset_learned_int_bootstrap": (
         "multiroom / ppo + bigan, r_i bootstrapped at ends / resettable, adaptive share of resets (goal learned)"
     ),
+    "adventurer_reset_explore": (
+        "multiroom / ppo + bigan, r_i bootstrapped at ends / resettable, 0.5 of resets, memory's episodes played at "
+        "random"
+    ),
     "ensemble": "multiroom / ppo + bigan+rnd",
     "ensemble_scale": "multiroom / ppo + bigan+rnd (scaled)",
     "adventurer_eq5": "multiroom / ppo + bigan (Eq. 5)",

@@ -116,3 +116,49 @@ def test_make_models_gives_the_trunk_its_compute_dtype():
     assert trunk.compute_dtype is torch.bfloat16
     assert td["action_log_prob"].dtype == torch.float32 and td["logits"].dtype == torch.float32
     assert td["hidden"].dtype == torch.float32
+
+
+def _constant_policy(action: int, key: str = "pixels"):
+    from tensordict.nn import TensorDictModule
+
+    return TensorDictModule(
+        lambda obs: torch.full(obs.shape[:-3], action, dtype=torch.long), in_keys=[key], out_keys=["action"]
+    )
+
+
+def test_explore_from_memory_draws_actions_only_for_the_episodes_from_memory():
+    from tensordict import TensorDict
+    from torchrl.data import Categorical, Composite, OneHot
+
+    from torchrl_adventurer.models import ExploreFromMemory
+
+    flag = torch.tensor([[False], [True], [False], [True]])
+    td = TensorDict(pixels=torch.zeros(4, 3, 2, 2), reset_from_memory=flag, batch_size=[4])
+    explore = ExploreFromMemory(_constant_policy(2), Composite(action=Categorical(7, shape=(4,)), shape=(4,)))
+    draws = torch.stack([explore(td.clone())["action"] for _ in range(700)])  # [700, 4]
+    assert (draws[:, [0, 2]] == 2).all()  # the policy's own action where the episode started at the env's start
+    counts = torch.bincount(draws[:, [1, 3]].reshape(-1), minlength=7)
+    assert counts.min() >= 140  # uniform over 7 actions: 200 each of 1,400 draws (4.4 sigma above 140)
+
+    # a one-hot spec, unbatched (drawn for the tensordict's batch): one-hot draws where the flag is set
+    hot = ExploreFromMemory(_constant_policy_onehot(), Composite(action=OneHot(7)))
+    out = hot(td.clone())["action"]
+    assert out.shape == (4, 7) and (out.sum(-1) == 1).all() and (out[[0, 2]].argmax(-1) == 0).all()
+
+    with pytest.raises(KeyError, match="put ResetToNovelState on the env"):
+        explore(td.exclude("reset_from_memory"))
+    with pytest.raises(ValueError, match=r"batch shape \(3,\) is not the end of the tensordict's \(4,\)"):
+        ExploreFromMemory(_constant_policy(2), Composite(action=Categorical(7, shape=(3,)), shape=(3,)))(td.clone())
+    with pytest.raises(TypeError, match="pass env.full_action_spec"):
+        ExploreFromMemory(_constant_policy(2), Categorical(7))
+
+
+def _constant_policy_onehot():
+    from tensordict.nn import TensorDictModule
+
+    def first(obs):
+        out = torch.zeros(*obs.shape[:-3], 7, dtype=torch.long)
+        out[..., 0] = 1
+        return out
+
+    return TensorDictModule(first, in_keys=["pixels"], out_keys=["action"])

@@ -681,3 +681,58 @@ def test_policy_obs_norm_statistics_reach_the_multi_collectors_workers():
     finally:
         collector.shutdown()
     assert i == 1 and int(norm.count) == 128
+
+
+def test_explore_from_memory_on_a_real_collector_plays_only_the_memory_episodes_at_random():
+    from tensordict.nn import TensorDictModule
+
+    env = make_env("multiroom")
+    novelty = make_novelty(
+        "rnd", env.observation_spec, task_spec("multiroom"), latent_dim=8, hidden=8, channels=(8, 8, 8)
+    )
+    env_fn = functools.partial(
+        make_worker_env,
+        name="multiroom",
+        num_envs=2,
+        novelty=novelty,
+        memory_size=4,
+        epoch_length=32,
+        memory_probability=0.5,
+        max_episode_steps=8,
+    )
+    forward = TensorDictModule(  # always action 2 (forward): a policy whose actions are known
+        lambda px: torch.full(px.shape[:-3], 2, dtype=torch.long), in_keys=["pixels"], out_keys=["action"]
+    )
+    collector = make_collector(env_fn, forward, frames_per_batch=64, total_frames=256, explore_from_memory=True)
+    try:
+        batches = list(collector)
+    finally:
+        collector.shutdown()
+    flags = torch.cat([b["reset_from_memory"].reshape(-1) for b in batches])
+    actions = torch.cat([b["action"].reshape(-1) for b in batches])
+    assert 0 < flags.sum() < flags.numel()  # both kinds of episode were played
+    assert (actions[~flags] == 2).all()  # from the env's start: the policy's own
+    assert (actions[flags] != 2).float().mean() > 0.7  # from memory: uniform over 7 actions (6/7 not forward)
+    with pytest.raises(ValueError, match="explore_from_memory runs in one process"):
+        make_collector(env_fn, forward, frames_per_batch=64, total_frames=256, num_workers=2, explore_from_memory=True)
+
+
+def test_memory_policy_random_trains_ppo_on_the_episodes_from_the_envs_start_only(tmp_path, monkeypatch):
+    flags, trained = [], []
+    learn, update = trainer_module.AdventurerTrainer.learn, trainer_module.ppo_update
+
+    def recording_learn(self, batch):
+        flags.append(batch["reset_from_memory"].reshape(-1).clone())
+        return learn(self, batch)
+
+    def recording_update(loss_fn, optim, batch, **kwargs):
+        trained.append(batch["reset_from_memory"].reshape(-1).clone())
+        return update(loss_fn, optim, batch, **kwargs)
+
+    monkeypatch.setattr(trainer_module.AdventurerTrainer, "learn", recording_learn)
+    monkeypatch.setattr(trainer_module, "ppo_update", recording_update)
+    args = ("env=multiroom", "resettable=true", "memory_policy=random", "memory_probability=0.5", "memory_size=4")
+    _run(tmp_path, *args, "rollout_steps=16", "max_episode_steps=4", "total_frames=128")
+    assert len(flags) == len(trained) == 4 and any(f.any() for f in flags)  # some episodes came from memory
+    for seen, own in zip(flags, trained, strict=True):
+        assert not own.any() and own.numel() == int((~seen).sum())  # PPO took exactly the env-start steps

@@ -25,6 +25,7 @@ from ._compat import forget_sender_state, set_ray_weight_sync_timeout
 from .envs.factory import make_env
 from .envs.intrinsic import NoveltyTransform
 from .envs.memory import AdaptiveResetShare, NoveltyMemory, ResetToNovelState
+from .models import ExploreFromMemory
 
 __all__ = [
     "ESTIMATOR_MODEL_ID",
@@ -169,12 +170,16 @@ def make_collector(
     ray_collectors: int | None = None,
     workers_per_collector: int = 1,
     ray_address: str | None = None,
+    explore_from_memory: bool = False,
 ):
     """The collector of a run. ``env_fn(worker)`` builds a worker's envs (a
     ``functools.partial`` of :func:`make_worker_env`); ``novelty`` is the
     learner's transform when those envs score novelty (worker-side scoring),
     else ``None`` (the learner scores the collected batch). ``actor=None``: a
-    uniform-random policy. The policy is feed-forward, so the collectors add
+    uniform-random policy; ``explore_from_memory``: ``actor`` in the episodes
+    from the env's start, uniform-random actions in those the resettable
+    premise started from its memory (:class:`~torchrl_adventurer.models.ExploreFromMemory`,
+    one process only). The policy is feed-forward, so the collectors add
     none of TorchRL's recurrent-policy transforms.
 
     - ``num_workers=None``, ``ray_collectors=None``: one ``Collector`` in this
@@ -205,6 +210,10 @@ def make_collector(
     version of both."""
     if num_workers is None and ray_collectors is None:
         env = env_fn(0)
+        if explore_from_memory:
+            if actor is None:
+                raise ValueError("explore_from_memory switches a policy's actions per episode: pass the policy")
+            actor = ExploreFromMemory(actor, env.full_action_spec)
         actor = RandomPolicy(env.full_action_spec) if actor is None else actor
         return Collector(
             env,
@@ -215,6 +224,11 @@ def make_collector(
             storing_device=device,  # the batch lands where the learner works on it
             env_device="cpu",
             auto_register_policy_transforms=False,
+        )
+    if explore_from_memory:
+        raise ValueError(
+            "explore_from_memory runs in one process (the policy that switches per episode is built on the "
+            "collector's env): num_workers=None and ray_collectors=None"
         )
     if actor is None:
         raise ValueError(

@@ -56,6 +56,7 @@ GROUPS = {
         "memory_ranking",
         "memory_probability",
         "memory_share_rule",
+        "memory_policy",
     ),
     "ppo": (
         "lr",
@@ -259,6 +260,12 @@ class PPOConfig:
     ``start_success``, 0.9 until an episode succeeds, then 0.1 + 0.8 x the start's success rate;
     ``goal_learned``, 1 (Appendix A) until half the memory's episodes reach the goal flag (never on Atari,
     which has none), then 0.1 + 0.8 x the start's success rate"""
+    memory_policy: Literal["policy", "random"] = "policy"
+    """who acts in the episodes that start from the memory: ``policy``, the PPO policy, which trains on them as on
+    every other (Appendix A); ``random``, uniform-random actions (Go-Explore's explore phase, Ecoffet et al. 2021)
+    while PPO trains on the episodes from the env's start only (the estimator and the memory take every state;
+    ``models.ExploreFromMemory``). Needs a share of resets from the env's start (``memory_probability`` below 1,
+    or ``auto`` with a rule other than ``goal_learned``) and ``collector=single``"""
     # ---- PPO: none takes the task's setting (envs.factory.PPO_DEFAULTS; --help lists them)
     lr: float | None = None
     """Adam learning rate of the policy and the critics"""
@@ -438,6 +445,28 @@ class PPOConfig:
             errs.append(
                 f"memory_share_rule={self.memory_share_rule} sets an adaptive share: set memory_probability=auto"
             )
+        if self.memory_policy != "policy":
+            if not self.resettable:
+                errs.append("memory_policy is a resettable=true key: set resettable=true")
+            elif self.policy == "random":
+                errs.append("policy=random plays every episode at random already: leave memory_policy=policy")
+            elif self.memory_probability == 1.0:
+                errs.append(
+                    f"memory_policy={self.memory_policy} trains PPO on the episodes from the env's start only, and "
+                    "memory_probability=1.0 starts every one from the memory (after the first epoch): set "
+                    "memory_probability below 1 (e.g. 0.5)"
+                )
+            elif self.memory_probability == "auto" and self.memory_share_rule == "goal_learned":
+                errs.append(
+                    f"memory_policy={self.memory_policy} trains PPO on the episodes from the env's start only, and "
+                    "memory_share_rule=goal_learned starts every one from the memory until the memory's episodes "
+                    "reach the goal (never on Atari): set a fixed memory_probability (e.g. 0.5), or another rule"
+                )
+            if self.collector != "single":
+                errs.append(
+                    f"memory_policy={self.memory_policy} switches the actions per episode in this process's policy, "
+                    f"and collector={self.collector} acts in other processes: set collector=single"
+                )
         if self.eval_every < 0:
             errs.append(f"eval_every must be >= 0 (0: no evaluation), got {self.eval_every}")
         if self.eval_max_steps <= 0:

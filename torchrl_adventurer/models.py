@@ -1,4 +1,5 @@
-"""Actor and dual critic for the paper's tasks (``make_models``), and the dual value head they use."""
+"""Actor and dual critic for the paper's tasks (``make_models``), the dual value head they use, and
+:class:`ExploreFromMemory`, the policy that plays the resettable premise's memory episodes at random."""
 
 from __future__ import annotations
 
@@ -13,10 +14,19 @@ from torch.distributions import Categorical
 from torchrl.data import Composite, OneHot
 from torchrl.modules import ActorValueOperator, OneHotCategorical, ProbabilisticActor, TanhNormal
 
+from . import keys as K
 from .novelty.base import RunningObsNorm, autocast_dtype
 from .novelty.networks import conv_layers, conv_shapes
 
-__all__ = ["ActorCritic", "DualValueHead", "ImageTrunk", "make_dual_critic", "make_models", "observation_norms"]
+__all__ = [
+    "ActorCritic",
+    "DualValueHead",
+    "ExploreFromMemory",
+    "ImageTrunk",
+    "make_dual_critic",
+    "make_models",
+    "observation_norms",
+]
 
 
 class DualValueHead(nn.Module):
@@ -214,3 +224,77 @@ def observation_norms(module: nn.Module) -> list[RunningObsNorm]:
         if isinstance(m, RunningObsNorm):
             seen.setdefault(id(m), m)
     return list(seen.values())
+
+
+class ExploreFromMemory(TensorDictModuleBase):
+    """A policy that acts uniformly at random in the episodes that started from the
+    resettable premise's memory, and as ``policy`` in the others: Go-Explore's split
+    (Ecoffet et al. 2021), where the states returned to are explored by random
+    actions while the learned policy trains on the episodes from the env's start.
+
+    It reads ``reset_from_memory`` (written at every step by
+    :class:`~torchrl_adventurer.envs.ResetToNovelState`, so it holds for the whole
+    episode) and replaces, env by env, the actions ``policy`` wrote with a draw of
+    ``action_spec``. The policy's other outputs (its log-probability among them)
+    stay those of its own action, so a learner must leave the memory's steps out
+    of its update (:class:`~torchrl_adventurer.trainers.AdventurerTrainer` does
+    with ``memory_policy=random``).
+
+    Args:
+        policy: the learned policy (a ``TensorDictModule``).
+        action_spec: the env's ``full_action_spec`` (its batch shape, or none).
+
+    Keyword Args:
+        from_memory_key: where the flag is. Default: ``"reset_from_memory"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.data import Categorical, Composite
+        >>> spec = Composite(action=Categorical(1000, shape=(2,)), shape=(2,))
+        >>> greedy = TensorDictModule(lambda o: torch.zeros(o.shape[:-1], dtype=torch.long), ["obs"], ["action"])
+        >>> explore = ExploreFromMemory(greedy, spec)
+        >>> td = TensorDict(obs=torch.zeros(2, 3), reset_from_memory=torch.tensor([[False], [True]]), batch_size=[2])
+        >>> action = explore(td)["action"]
+        >>> int(action[0]), bool(action[1] != 0)  # the policy's own action; a random one (999 times in 1000)
+        (0, True)
+    """
+
+    def __init__(
+        self, policy: TensorDictModuleBase, action_spec: Composite, *, from_memory_key: NestedKey = K.RESET_FROM_MEMORY
+    ):
+        super().__init__()
+        if not isinstance(action_spec, Composite):
+            raise TypeError(
+                f"ExploreFromMemory draws every action key of the env's full_action_spec (a Composite), got "
+                f"{type(action_spec).__name__}: pass env.full_action_spec"
+            )
+        self.policy, self.action_spec, self.from_memory_key = policy, action_spec, from_memory_key
+        self.in_keys = [*policy.in_keys, from_memory_key]
+        self.out_keys = list(policy.out_keys)
+
+    def forward(self, tensordict):
+        flag = tensordict.get(self.from_memory_key, None)
+        if flag is None:
+            raise KeyError(
+                f"ExploreFromMemory reads {self.from_memory_key!r}, which the env does not write: put "
+                "ResetToNovelState on the env (the resettable premise), or act with the policy alone"
+            )
+        tensordict = self.policy(tensordict)
+        batch = tensordict.batch_size
+        flag = flag.reshape(batch)
+        if not flag.any():
+            return tensordict
+        spec_shape = self.action_spec.shape
+        if tuple(batch[len(batch) - len(spec_shape) :]) != tuple(spec_shape):
+            raise ValueError(
+                f"the action spec's batch shape {tuple(spec_shape)} is not the end of the tensordict's "
+                f"{tuple(batch)}: pass the full_action_spec of the env this policy acts in"
+            )
+        draw = self.action_spec.rand(batch[: len(batch) - len(spec_shape)])
+        for key in self.action_spec.keys(True, True):
+            action = tensordict.get(key)
+            mask = flag.reshape(*batch, *[1] * (action.ndim - len(batch)))
+            tensordict.set(key, torch.where(mask, draw.get(key).to(action.dtype), action))
+        return tensordict

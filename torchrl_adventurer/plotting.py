@@ -67,6 +67,8 @@ def _label(run_dir: Path) -> str:
             )
             if c.get("memory_ranking") == "uniform":
                 resets += ", memory drawn uniformly"
+            if c.get("memory_policy", "policy") == "random":
+                resets += ", memory's episodes played at random"
         bonus = "ppo" if novelty == "none" else f"ppo + {novelty}"
         if "+" in novelty and (c.get("novelty_kwargs") or {}).get("standardize") == "scale":
             bonus += " (scaled)"

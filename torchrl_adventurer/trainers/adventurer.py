@@ -74,6 +74,9 @@ class AdventurerTrainer:
 
     With ``policy=random`` and the resettable premise, steps 4 and 5 are left
     out: the estimator trains only to rank the visited states for the memory.
+    With ``memory_policy=random``, the episodes started from the memory are
+    played at random (:class:`~torchrl_adventurer.models.ExploreFromMemory`)
+    and step 5 trains on the others only.
 
     The resettable premise's memory (Appendix A) lives in the envs
     (:class:`~torchrl_adventurer.envs.ResetToNovelState`) and is filled as they step.
@@ -276,6 +279,7 @@ class AdventurerTrainer:
             ray_collectors=ray_collectors,
             workers_per_collector=cfg.num_workers_per_collector,
             ray_address=cfg.ray_address,
+            explore_from_memory=cfg.memory_policy == "random",
         )
 
     def learn(self, batch: TensorDictBase) -> dict[str, float]:
@@ -303,15 +307,18 @@ class AdventurerTrainer:
             # batch's rewards and the policy, the update a copy of the visited states and the estimator)
             beside = self._beside_ppo.submit(self._estimator_update, batch) if novelty and self._beside_ppo else None
             with timer("ppo"):
-                ppo = ppo_update(
-                    self.loss_fn,
-                    self.optim,
-                    batch,
-                    epochs=cfg.ppo_epochs,
-                    minibatches=cfg.num_minibatches,
-                    max_grad_norm=cfg.max_grad_norm,
-                )
-                logs.update({f"train/{k}": v for k, v in ppo.items()})
+                # memory_policy=random: the episodes from the env's start (1 - train/frames_from_memory of them)
+                own = self._policy_steps(batch)
+                if own.numel() >= cfg.num_minibatches:
+                    ppo = ppo_update(
+                        self.loss_fn,
+                        self.optim,
+                        own,
+                        epochs=cfg.ppo_epochs,
+                        minibatches=cfg.num_minibatches,
+                        max_grad_norm=cfg.max_grad_norm,
+                    )
+                    logs.update({f"train/{k}": v for k, v in ppo.items()})
                 # after the update: the batch was collected and trained on with the old ones
                 for norm in self.obs_norms:
                     norm.update(batch.get(K.OBSERVATION))
@@ -326,6 +333,13 @@ class AdventurerTrainer:
             with timer("sync"):
                 self.collector.update_policy_weights_()
         return logs
+
+    def _policy_steps(self, batch: TensorDictBase) -> TensorDictBase:
+        """The steps PPO trains on: all of them, or with ``memory_policy=random`` those of the episodes from
+        the env's start (the memory's were played at random); their advantages are the full batch's."""
+        if self.cfg.memory_policy == "policy":
+            return batch
+        return batch[~batch.get(K.RESET_FROM_MEMORY).reshape(batch.shape)]
 
     def _estimator_update(self, batch: TensorDictBase) -> tuple[dict[str, float], float]:
         """The estimator's update on the batch's visited states, and its diagnostics: their logs and its seconds."""
