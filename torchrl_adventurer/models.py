@@ -282,16 +282,15 @@ class ExploreFromMemory(TensorDictModuleBase):
                 "ResetToNovelState on the env (the resettable premise), or act with the policy alone"
             )
         tensordict = self.policy(tensordict)
-        batch = tensordict.batch_size
-        flag = flag.reshape(batch)
-        if not flag.any():
-            return tensordict
-        spec_shape = self.action_spec.shape
-        if tuple(batch[len(batch) - len(spec_shape) :]) != tuple(spec_shape):
+        batch, spec_shape = tensordict.batch_size, self.action_spec.shape
+        if len(spec_shape) > len(batch) or tuple(batch[len(batch) - len(spec_shape) :]) != tuple(spec_shape):
             raise ValueError(
                 f"the action spec's batch shape {tuple(spec_shape)} is not the end of the tensordict's "
                 f"{tuple(batch)}: pass the full_action_spec of the env this policy acts in"
             )
+        flag = flag.reshape(batch)
+        if not flag.any():
+            return tensordict
         draw = self.action_spec.rand(batch[: len(batch) - len(spec_shape)])
         for key in self.action_spec.keys(True, True):
             action = tensordict.get(key)
