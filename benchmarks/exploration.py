@@ -129,6 +129,16 @@ METHODS = {
         "memory_policy=random",
         "episodic_intrinsic=bootstrap",
     ],
+    # ... and only the memory's own episodes feed the memory: below a share of 1 the states near the env's start grow
+    # rare, so they score as novel, and the episodes from the start pull the memory back there
+    "adventurer_reset_explore_memory": [
+        "novelty=bigan",
+        "resettable=true",
+        "memory_probability=0.5",
+        "memory_policy=random",
+        "memory_admission=memory",
+        "episodic_intrinsic=bootstrap",
+    ],
     # one estimator of the BiGAN and RND, their standardised scores averaged
     "ensemble": ["novelty=bigan+rnd"],
     # ... over their running std without centring: non-negative, where the z-scores pay most steps a negative reward
@@ -155,6 +165,7 @@ ARM_KEYS = frozenset(
         "memory_probability",
         "memory_share_rule",
         "memory_policy",
+        "memory_admission",
         "episodic",
         "episodic_ridge",
         "episodic_embedding",

@@ -88,6 +88,11 @@ VALIDATE_CASES = [
         r"memory_share_rule=success_gap sets an adaptive share: set memory_probability=auto",
     ),
     (
+        "memory_admission_alone",
+        ["memory_admission=memory"],
+        r"memory_admission is a resettable=true key: set resettable=true",
+    ),
+    (
         "memory_policy_alone",
         ["memory_policy=random"],
         r"memory_policy is a resettable=true key: set resettable=true",

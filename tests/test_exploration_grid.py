@@ -41,6 +41,10 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
         "multiroom / ppo + bigan, r_i bootstrapped at ends / resettable, 0.5 of resets, memory's episodes played at "
         "random"
     ),
+    "adventurer_reset_explore_memory": (
+        "multiroom / ppo + bigan, r_i bootstrapped at ends / resettable, 0.5 of resets, memory's episodes played at "
+        "random, memory fed by its own episodes"
+    ),
     "ensemble": "multiroom / ppo + bigan+rnd",
     "ensemble_scale": "multiroom / ppo + bigan+rnd (scaled)",
     "adventurer_eq5": "multiroom / ppo + bigan (Eq. 5)",

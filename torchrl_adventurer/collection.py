@@ -114,6 +114,7 @@ def make_worker_env(
     epoch_length: int | None = None,
     memory_probability: float | str = 1.0,
     memory_share_rule: str = "goal_learned",
+    memory_admission: str = "all",
     **env_kwargs,
 ) -> EnvBase:
     """Worker ``worker``'s envs (:func:`~torchrl_adventurer.envs.factory.make_env`
@@ -125,7 +126,8 @@ def make_worker_env(
     :class:`~torchrl_adventurer.envs.EnvSnapshot` that starts a reset from
     memory with probability ``memory_probability`` (``"auto"``: an
     :class:`~torchrl_adventurer.envs.AdaptiveResetShare` with rule
-    ``memory_share_rule``). Picklable as a
+    ``memory_share_rule``), and whose memory takes the states of the episodes
+    ``memory_admission`` names (``ResetToNovelState``'s ``admit_from``). Picklable as a
     ``functools.partial``, for collector workers."""
     if memory_size is not None and novelty is None:
         raise ValueError("the resettable premise (memory_size) needs a novelty estimator to rank states by")
@@ -151,6 +153,7 @@ def make_worker_env(
                     seed=seed + worker,
                 ),
                 probability=share,
+                admit_from=memory_admission,
             )
         )
     return env

@@ -57,6 +57,7 @@ GROUPS = {
         "memory_probability",
         "memory_share_rule",
         "memory_policy",
+        "memory_admission",
     ),
     "ppo": (
         "lr",
@@ -266,6 +267,11 @@ class PPOConfig:
     while PPO trains on the episodes from the env's start only (the estimator and the memory take every state;
     ``models.ExploreFromMemory``). Needs a share of resets from the env's start (``memory_probability`` below 1,
     or ``auto`` with a rule other than ``goal_learned``) and ``collector=single``"""
+    memory_admission: Literal["all", "memory"] = "all"
+    """whose states may enter the memory: ``all`` episodes' (Appendix A), or ``memory``, only those of episodes that
+    started from it (any episode's while the memory is empty, the first epoch's included). Below a share of 1 the
+    states near the env's start grow rare once most episodes start from the memory, so the estimator scores them as
+    novel and the episodes from the start pull the memory back there (``envs.ResetToNovelState``'s ``admit_from``)"""
     # ---- PPO: none takes the task's setting (envs.factory.PPO_DEFAULTS; --help lists them)
     lr: float | None = None
     """Adam learning rate of the policy and the critics"""
@@ -445,6 +451,8 @@ class PPOConfig:
             errs.append(
                 f"memory_share_rule={self.memory_share_rule} sets an adaptive share: set memory_probability=auto"
             )
+        if self.memory_admission != "all" and not self.resettable:
+            errs.append("memory_admission is a resettable=true key: set resettable=true")
         if self.memory_policy != "policy":
             if not self.resettable:
                 errs.append("memory_policy is a resettable=true key: set resettable=true")

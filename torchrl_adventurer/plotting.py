@@ -69,6 +69,8 @@ def _label(run_dir: Path) -> str:
                 resets += ", memory drawn uniformly"
             if c.get("memory_policy", "policy") == "random":
                 resets += ", memory's episodes played at random"
+            if c.get("memory_admission", "all") == "memory":
+                resets += ", memory fed by its own episodes"
         bonus = "ppo" if novelty == "none" else f"ppo + {novelty}"
         if "+" in novelty and (c.get("novelty_kwargs") or {}).get("standardize") == "scale":
             bonus += " (scaled)"

@@ -227,6 +227,30 @@ def test_below_probability_one_the_other_resets_start_where_the_env_starts(proba
         ResetToNovelState(mem, probability=1.5)
 
 
+def test_admit_from_memory_keeps_the_episodes_from_the_envs_start_out_of_a_filled_memory():
+    env, mem = _resettable_fetch(probability=0.0, admit_from="memory")
+    env.rollout(60, break_when_any_done=False)  # the first epoch: the memory is empty, so every episode offers
+    assert mem.previous_size == 5
+    env.rollout(60, break_when_any_done=False)  # every reset where the env starts (probability 0): none offers
+    assert mem.previous_size == 0
+    env.rollout(60, break_when_any_done=False)  # the memory empty again: they offer
+    assert mem.previous_size == 5
+    plain, plain_mem = _resettable_fetch(probability=0.0)  # admit_from="all": every epoch
+    plain.rollout(60, break_when_any_done=False), plain.rollout(60, break_when_any_done=False)
+    assert plain_mem.previous_size == 5
+
+    kept = {}
+    for admit_from in ("all", "memory"):  # every episode from the memory: the two are one
+        torch.manual_seed(0)
+        env, mem = _resettable_fetch(probability=1.0, admit_from=admit_from)
+        for _ in range(3):
+            env.rollout(60, break_when_any_done=False)
+        kept[admit_from] = [(b, s.tolist()) for b, s in mem.previous_items()]
+    assert kept["all"] == kept["memory"] and len(kept["all"]) == 5
+    with pytest.raises(ValueError, match="admit_from must be one of all, memory, got 'start'"):
+        ResetToNovelState(mem, admit_from="start")
+
+
 def test_serial_env_scores_in_one_batch_and_restores_only_the_envs_being_reset():
     env = make_env("fetch_pick_and_place", num_envs=2, seed=0, snapshots=True)
     est = make_estimator("bigan", tuple(env.observation_spec["observation"].shape[-1:]), hidden=16, latent_dim=4)

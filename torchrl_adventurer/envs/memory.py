@@ -598,6 +598,14 @@ class ResetToNovelState(Transform):
       from losing a life restores episodes that end at once. States of a
       truncated episode are admitted at the truncation. ``admit_delay=0``
       admits at once.
+    * **Which episodes feed the memory** (``admit_from``). ``"all"``
+      (Appendix A): every episode's states are candidates. ``"memory"``: only
+      those of episodes that started from the memory, and any episode's while
+      the previous epoch's memory is empty (the first epoch, or after an epoch
+      that admitted nothing). Below a share of 1, the states near the env's
+      start become rare once most episodes start from the memory, so the
+      estimator scores them as novel, and the episodes from the start pull the
+      memory back there.
 
     Writes ``reset_from_memory`` (bool, whether the running episode started
     from memory), ``memory_novelty`` (min / mean / max novelty of the previous
@@ -614,6 +622,8 @@ class ResetToNovelState(Transform):
             :class:`AdaptiveResetShare` that sets it epoch by epoch. Default: 1.0.
         admit_delay: steps a candidate waits before it enters. Default: 12
             (Montezuma's death sequence is about 12 agent steps long).
+        admit_from: ``"all"`` or ``"memory"``: which episodes' states may
+            enter the memory (above). Default: ``"all"``.
         lives_key: the observation key of the lives count. Default: ``"lives"``
             (ignored when the env has no such key).
         success_key: where the env reports reaching the goal; the
@@ -626,6 +636,8 @@ class ResetToNovelState(Transform):
         restore_key: :class:`EnvSnapshot`'s key of whether to restore it. Default: ``"restore"``.
     """
 
+    ADMIT_FROM = ("all", "memory")
+
     def __init__(
         self,
         memory: NoveltyMemory,
@@ -633,6 +645,7 @@ class ResetToNovelState(Transform):
         novelty_key: NestedKey = K.NOVELTY,
         probability: float | AdaptiveResetShare = 1.0,
         admit_delay: int = 12,
+        admit_from: Literal["all", "memory"] = "all",
         lives_key: NestedKey = K.LIVES,
         success_key: NestedKey = K.IS_SUCCESS,
         reward_key: NestedKey = "reward",
@@ -650,6 +663,9 @@ class ResetToNovelState(Transform):
             raise ValueError(f"probability must lie in [0, 1] or be an AdaptiveResetShare, got {probability}")
         if admit_delay < 0:
             raise ValueError(f"admit_delay must be >= 0, got {admit_delay}")
+        if admit_from not in self.ADMIT_FROM:
+            raise ValueError(f"admit_from must be one of {', '.join(self.ADMIT_FROM)}, got {admit_from!r}")
+        self.admit_from = admit_from
         self.memory = memory
         self._probability = None if self.share is not None else float(probability)
         self.admit_delay = int(admit_delay)
@@ -724,6 +740,10 @@ class ResetToNovelState(Transform):
                     )
                     self._reached[i] = self._succeeded[i] = False
         epochs = self.memory.epochs
+        # admit_from=memory: the episodes from the env's start offer no state while the memory holds some
+        offers = [True] * n
+        if self.admit_from == "memory" and self.memory.previous_size:
+            offers = self._flag_buffer(next_tensordict.batch_size).view(-1).tolist()
         for i, b in enumerate(novelty):
             pending = self._pending[i]
             died = bool(terminated[i]) or (
@@ -738,7 +758,7 @@ class ResetToNovelState(Transform):
                 pending.clear()
                 continue
             # ranked by its novelty, or by a draw (memory_ranking=uniform) taken only for a state that may enter
-            if not done[i] and self.memory.would_enter(rank := self.memory.priority(b)):
+            if offers[i] and not done[i] and self.memory.would_enter(rank := self.memory.priority(b)):
                 pending.append((self.admit_delay, rank, states[i].clone()))
             self._admit(pending, due_only=not done[i])  # a truncated episode ended without a death
         self.memory.tick(n)

@@ -250,6 +250,7 @@ class AdventurerTrainer:
                 memory_ranking=cfg.memory_ranking,
                 memory_probability=cfg.memory_probability,
                 memory_share_rule=cfg.memory_share_rule,
+                memory_admission=cfg.memory_admission,
                 epoch_length=per_worker * cfg.rollout_steps,
             )
             if cfg.resettable
