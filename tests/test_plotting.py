@@ -143,6 +143,13 @@ def test_more_than_ten_arms_still_get_a_colour_each(tmp_path, saved_figures):
     from matplotlib.colors import to_rgba
 
     assert len(lines) == 12 and len({to_rgba(line.get_color()) for line in lines}) == 12  # "C10" is "C0"
+    # one legend under the panels, each arm once with its colour, and none in a panel (it would fill it)
+    fig = saved_figures[0][0]
+    assert fig.axes[0].get_legend() is None and len(fig.legends) == 1
+    entries = {
+        t.get_text(): to_rgba(h.get_color()) for t, h in zip(fig.legends[0].get_texts(), fig.legends[0].legend_handles)
+    }
+    assert entries == {line.get_label(): to_rgba(line.get_color()) for line in lines}
 
 
 def test_aggregate_at_a_budget_leaves_out_runs_short_of_it(tmp_path):

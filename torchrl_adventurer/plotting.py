@@ -148,19 +148,29 @@ def plot_runs(
             grid = np.linspace(lo, hi, points) if hi > lo else np.array([lo])
             ys = np.stack([np.interp(grid, c[:, 0], c[:, 1]) for c in curves])
             mean, std = ys.mean(0), ys.std(0)
-            # a long label on two lines, so that a panel's legend stays within the panel (with more than 10 arms
-            # the legend fills the panel's height already: one line each)
-            text = f"{label} (n={len(curves)})"
-            text = text if many_arms else "\n".join(textwrap.wrap(text, 80))
+            # a long label on two lines, so that a panel's legend stays within the panel
+            text = "\n".join(textwrap.wrap(f"{label} (n={len(curves)})", 80))
             ax.plot(grid, mean, label=text, color=colours[label])
             ax.fill_between(grid, mean - std, mean + std, alpha=0.25, color=colours[label])
         ax.set_xlabel("frames")
         ax.set_title(metric)
         ax.grid(alpha=0.3)
-        if ax.lines:  # with many arms the legend covers part of a panel: let the curves show through it
+        if ax.lines and not many_arms:  # with several arms the legend covers part of a panel: let curves show through
             many = len(ax.lines) > 5
             ax.legend(fontsize=6 if many else 7, framealpha=0.35 if many else 0.8)
-    fig.tight_layout()
+    if many_arms:  # one legend under the panels (a panel's would fill it): each arm's colour and its seeds
+        from matplotlib.lines import Line2D
+
+        labels = sorted(groups)
+        handles = [Line2D([], [], color=colours[label]) for label in labels]
+        texts = [f"{label} (n={len(groups[label])})" for label in labels]
+        height = 0.2 * -(-len(labels) // 2) + 0.3  # inches: two columns of 8-point lines
+        width, panels_height = fig.get_size_inches()
+        fig.set_size_inches(width, panels_height + height)
+        fig.legend(handles, texts, loc="lower center", ncol=2, fontsize=8, frameon=False)
+        fig.tight_layout(rect=(0, height / (panels_height + height), 1, 1))
+    else:
+        fig.tight_layout()
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_png, dpi=100)
