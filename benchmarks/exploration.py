@@ -43,6 +43,11 @@ once the resettable premise starts episodes from the memory's states; this
 is:
 
     python benchmarks/exploration.py evaluate --env multiroom --root runs/grid --frames 1000000
+
+``memory`` reads a resettable Montezuma run's checkpoint and says where its premise's memory stood: the rooms of
+the states kept for the next epoch, and how many hold a key:
+
+    python benchmarks/exploration.py memory --env montezuma --root runs/grid --methods adventurer_reset --seeds 0
 """
 
 from __future__ import annotations
@@ -392,6 +397,30 @@ def log_start_eval(run: Path, result: dict, frames: int) -> None:
         f.write_text(f"{frames},{result[metric]}\n")
 
 
+def memory_rooms(run: Path) -> dict:
+    """Where a Montezuma run's premise memory stood at its last checkpoint: the rooms of the states kept
+    for the next epoch (RAM byte 3, room 1 the start's) and how many of them hold a key."""
+    from collections import Counter
+
+    from torchrl_adventurer.checkpoint import load_checkpoint
+    from torchrl_adventurer.envs.atari import MONTEZUMA_KEY_BITS
+    from torchrl_adventurer.envs.factory import make_single_env
+    from torchrl_adventurer.envs.snapshot import decode_state, restore
+
+    config = json.loads((run / "config.json").read_text())
+    if config.get("env") != "montezuma" or not config.get("resettable"):
+        raise ValueError(f"{run} is not a resettable Montezuma run: its memory's rooms are Montezuma's RAM")
+    kept = load_checkpoint(run / "checkpoint.pt")["parts"]["memory"]["previous"]
+    env = make_single_env("montezuma", seed=0)
+    rooms, with_key = Counter(), 0
+    for _, state in kept:
+        room, _, _, inventory = restore(env, decode_state(torch.as_tensor(state))).get("ram_cell").tolist()
+        rooms[int(room)] += 1
+        with_key += bool(inventory & MONTEZUMA_KEY_BITS)
+    env.close()
+    return {"states": len(kept), "rooms": dict(sorted(rooms.items())), "with_key": with_key}
+
+
 def evaluate_runs(root: Path, export: Path | None, folder: str, methods: list[str], frames: int, **kw) -> dict:
     """:func:`evaluate_from_start` on every run under ``root/folder`` whose
     checkpoint has ``frames`` frames or more, logged into the run and, where
@@ -568,7 +597,7 @@ def aggregate(
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("command", choices=["run", "aggregate", "evaluate"])
+    p.add_argument("command", choices=["run", "aggregate", "evaluate", "memory"])
     p.add_argument("--env", default="montezuma")
     p.add_argument(
         "--methods",
@@ -631,6 +660,15 @@ def main(argv: list[str] | None = None) -> dict:
         }
         print(json.dumps(status))
         return status
+    if args.command == "memory":  # where each resettable run's memory stood at its last checkpoint
+        where = {
+            f"{m}/seed{s}": memory_rooms(run_dir(root, args.tag or args.env, m, s))
+            for m in args.methods
+            for s in args.seeds
+            if (run_dir(root, args.tag or args.env, m, s) / "checkpoint.pt").is_file()
+        }
+        print(json.dumps(where, indent=2))
+        return where
     if args.command == "evaluate":
         return evaluate_runs(
             root,

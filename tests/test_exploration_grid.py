@@ -391,3 +391,23 @@ def test_aggregate_names_the_settings_the_arms_do_not_share(tmp_path):
     )
     del res["adventurer_reset"]
     assert mod.mismatched_settings(res) == {} and "Settings that differ" not in mod.markdown_table(res, "multiroom")
+
+
+def test_memory_says_where_a_montezuma_runs_memory_stood(tmp_path):
+    from torchrl_adventurer.checkpoint import load_checkpoint
+    from torchrl_adventurer.trainers.adventurer import main
+
+    mod = _exploration()
+    run = tmp_path / "reset"
+    args = ["env=montezuma", "resettable=true", "memory_size=4", "rollout_steps=16", "num_envs=2", "total_frames=64"]
+    small = 'novelty_kwargs={"latent_dim": 8, "hidden": 32, "channels": [8, 8, 8]}'
+    main([*args, small, "obs_norm_warmup=16", "progress=false", "pictures=false", f"output_dir={run}"])
+    kept = load_checkpoint(run / "checkpoint.pt")["parts"]["memory"]["previous"]
+    where = mod.memory_rooms(run)
+    # 64 steps from the start stay in room 1, without the key: every kept state restored and read there
+    assert where == {"states": len(kept), "rooms": {1: len(kept)}, "with_key": 0} and len(kept) == 4
+    config = json.loads((run / "config.json").read_text())
+    (tmp_path / "plain").mkdir()
+    (tmp_path / "plain" / "config.json").write_text(json.dumps({**config, "resettable": False}))
+    with pytest.raises(ValueError, match="is not a resettable Montezuma run"):
+        mod.memory_rooms(tmp_path / "plain")
