@@ -269,9 +269,9 @@ class PPOConfig:
     or ``auto`` with a rule other than ``goal_learned``) and ``collector=single``"""
     memory_admission: Literal["all", "memory"] = "all"
     """whose states may enter the memory: ``all`` episodes' (Appendix A), or ``memory``, only those of episodes that
-    started from it (any episode's while the memory is empty, the first epoch's included). Below a share of 1 the
-    states near the env's start grow rare once most episodes start from the memory, so the estimator scores them as
-    novel and the episodes from the start pull the memory back there (``envs.ResetToNovelState``'s ``admit_from``)"""
+    started from it (any episode's while the memory is empty, the first epoch's included), for shares below 1, where
+    the states near the env's start grow rare and may score as novel (``envs.ResetToNovelState``'s ``admit_from``;
+    on Montezuma it bought keys, not rooms: docs/results.md)"""
     # ---- PPO: none takes the task's setting (envs.factory.PPO_DEFAULTS; --help lists them)
     lr: float | None = None
     """Adam learning rate of the policy and the critics"""

@@ -602,10 +602,10 @@ class ResetToNovelState(Transform):
       (Appendix A): every episode's states are candidates. ``"memory"``: only
       those of episodes that started from the memory, and any episode's while
       the previous epoch's memory is empty (the first epoch, or after an epoch
-      that admitted nothing). Below a share of 1, the states near the env's
-      start become rare once most episodes start from the memory, so the
-      estimator scores them as novel, and the episodes from the start pull the
-      memory back there.
+      that admitted nothing). Meant for a share below 1: once most episodes
+      start from the memory, the states near the env's start grow rare and may
+      score as novel, so the episodes from the start could pull the memory
+      back there.
 
     Writes ``reset_from_memory`` (bool, whether the running episode started
     from memory), ``memory_novelty`` (min / mean / max novelty of the previous
