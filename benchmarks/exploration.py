@@ -65,6 +65,15 @@ ROOT = Path(__file__).resolve().parents[1]
 #: Appendix A's premise until the memory's episodes have learned the goal, then the start's success rate: the
 #: arms built on it add one key each
 GOAL_LEARNED = ("novelty=bigan", "resettable=true", "memory_probability=auto", "memory_share_rule=goal_learned")
+#: Go-Explore's split: half the resets from memory, those episodes played at random, PPO trained on the others,
+#: its intrinsic return bootstrapped at their ends (they do not run on into a random episode)
+EXPLORE_SPLIT = (
+    "novelty=bigan",
+    "resettable=true",
+    "memory_probability=0.5",
+    "memory_policy=random",
+    "episodic_intrinsic=bootstrap",
+)
 
 METHODS = {
     "random": ["policy=random", "novelty=none"],
@@ -124,26 +133,11 @@ METHODS = {
     # ... stopped and valued at the last state instead (every end a truncation): a stopped return charges the agent
     # for every end, the goal's too (on the fixed layout the pilot above stopped reaching it from the memory)
     "adventurer_reset_learned_int_bootstrap": [*GOAL_LEARNED, "episodic_intrinsic=bootstrap"],
-    # Go-Explore's split: half the resets from memory, those episodes played at random (the premise's memory
-    # played by a random policy covers more than by PPO: random_reset), PPO trained on the episodes from the env's
-    # start only, its intrinsic return bootstrapped at their ends (they do not run on into a random episode)
-    "adventurer_reset_explore": [
-        "novelty=bigan",
-        "resettable=true",
-        "memory_probability=0.5",
-        "memory_policy=random",
-        "episodic_intrinsic=bootstrap",
-    ],
+    # Go-Explore's split (the premise's memory played by a random policy covers more than by PPO: random_reset)
+    "adventurer_reset_explore": [*EXPLORE_SPLIT],
     # ... and only the memory's own episodes feed the memory: below a share of 1 the states near the env's start grow
-    # rare, so they score as novel, and the episodes from the start pull the memory back there
-    "adventurer_reset_explore_memory": [
-        "novelty=bigan",
-        "resettable=true",
-        "memory_probability=0.5",
-        "memory_policy=random",
-        "memory_admission=memory",
-        "episodic_intrinsic=bootstrap",
-    ],
+    # rare and may score as novel, so the episodes from the start could pull the memory back there
+    "adventurer_reset_explore_memory": [*EXPLORE_SPLIT, "memory_admission=memory"],
     # one estimator of the BiGAN and RND, their standardised scores averaged
     "ensemble": ["novelty=bigan+rnd"],
     # ... over their running std without centring: non-negative, where the z-scores pay most steps a negative reward
@@ -661,12 +655,8 @@ def main(argv: list[str] | None = None) -> dict:
         print(json.dumps(status))
         return status
     if args.command == "memory":  # where each resettable run's memory stood at its last checkpoint
-        where = {
-            f"{m}/seed{s}": memory_rooms(run_dir(root, args.tag or args.env, m, s))
-            for m in args.methods
-            for s in args.seeds
-            if (run_dir(root, args.tag or args.env, m, s) / "checkpoint.pt").is_file()
-        }
+        runs = {f"{m}/seed{s}": run_dir(root, args.tag or args.env, m, s) for m in args.methods for s in args.seeds}
+        where = {name: memory_rooms(run) for name, run in runs.items() if (run / "checkpoint.pt").is_file()}
         print(json.dumps(where, indent=2))
         return where
     if args.command == "evaluate":

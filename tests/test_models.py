@@ -118,12 +118,15 @@ def test_make_models_gives_the_trunk_its_compute_dtype():
     assert td["hidden"].dtype == torch.float32
 
 
-def _constant_policy(action: int, key: str = "pixels"):
+def _constant_policy(action: int, one_hot: int | None = None):
+    """A policy that always takes ``action`` (an index, or one-hot over ``one_hot`` actions)."""
     from tensordict.nn import TensorDictModule
 
-    return TensorDictModule(
-        lambda obs: torch.full(obs.shape[:-3], action, dtype=torch.long), in_keys=[key], out_keys=["action"]
-    )
+    def act(obs):
+        index = torch.full(obs.shape[:-3], action, dtype=torch.long)
+        return index if one_hot is None else torch.nn.functional.one_hot(index, one_hot)
+
+    return TensorDictModule(act, in_keys=["pixels"], out_keys=["action"])
 
 
 def test_explore_from_memory_draws_actions_only_for_the_episodes_from_memory():
@@ -141,7 +144,7 @@ def test_explore_from_memory_draws_actions_only_for_the_episodes_from_memory():
     assert counts.min() >= 140  # uniform over 7 actions: 200 each of 1,400 draws (4.4 sigma above 140)
 
     # a one-hot spec, unbatched (drawn for the tensordict's batch): one-hot draws where the flag is set
-    hot = ExploreFromMemory(_constant_policy_onehot(), Composite(action=OneHot(7)))
+    hot = ExploreFromMemory(_constant_policy(0, one_hot=7), Composite(action=OneHot(7)))
     out = hot(td.clone())["action"]
     assert out.shape == (4, 7) and (out.sum(-1) == 1).all() and (out[[0, 2]].argmax(-1) == 0).all()
 
@@ -151,14 +154,3 @@ def test_explore_from_memory_draws_actions_only_for_the_episodes_from_memory():
         ExploreFromMemory(_constant_policy(2), Composite(action=Categorical(7, shape=(3,)), shape=(3,)))(td.clone())
     with pytest.raises(TypeError, match="pass env.full_action_spec"):
         ExploreFromMemory(_constant_policy(2), Categorical(7))
-
-
-def _constant_policy_onehot():
-    from tensordict.nn import TensorDictModule
-
-    def first(obs):
-        out = torch.zeros(*obs.shape[:-3], 7, dtype=torch.long)
-        out[..., 0] = 1
-        return out
-
-    return TensorDictModule(first, in_keys=["pixels"], out_keys=["action"])

@@ -723,9 +723,14 @@ class ResetToNovelState(Transform):
         lives = [None] * n if lives is None else lives.reshape(n, -1)[:, 0].tolist()
         terminated = next_tensordict.get("terminated").reshape(-1).tolist()
         done = next_tensordict.get("done").reshape(-1).tolist()
+        # each env's episode from memory? (read by the adaptive share and by admit_from=memory)
+        flags = (
+            self._flag_buffer(next_tensordict.batch_size).view(-1).tolist()
+            if self.share is not None or self.admit_from == "memory"
+            else None
+        )
         if self.share is not None:
             bar = self.memory.stats()[0] if self.memory.previous_size else math.inf
-            flags = self._flag_buffer(next_tensordict.batch_size).view(-1).tolist()
             success = next_tensordict.get(self.success_key, None)
             goal = success is not None
             if not goal:  # a task without a goal flag (Atari): any positive extrinsic reward
@@ -741,9 +746,7 @@ class ResetToNovelState(Transform):
                     self._reached[i] = self._succeeded[i] = False
         epochs = self.memory.epochs
         # admit_from=memory: the episodes from the env's start offer no state while the memory holds some
-        offers = [True] * n
-        if self.admit_from == "memory" and self.memory.previous_size:
-            offers = self._flag_buffer(next_tensordict.batch_size).view(-1).tolist()
+        offers = flags if self.admit_from == "memory" and self.memory.previous_size else [True] * n
         for i, b in enumerate(novelty):
             pending = self._pending[i]
             died = bool(terminated[i]) or (
