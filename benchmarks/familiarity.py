@@ -3,12 +3,14 @@
     python benchmarks/familiarity.py --estimators rnd bigan --seeds 0 1 --json results/familiarity.json
     python benchmarks/familiarity.py --quick                      # a tiny run, about a minute
     python benchmarks/familiarity.py --estimators bigan_before    # the BiGAN's configuration before
+    python benchmarks/familiarity.py --update epochs=1            # a quarter of the default schedule
 
 The protocol, per estimator and seed:
 
 1. Warm-up: ``--warm-batches`` batches of 1,024 Montezuma room-1 random-play
    frames (``room_frames(1, ...)``, newest frame), each fitted with the
-   recipe's default schedule, ``NoveltyTrainer.update`` (16 steps of 64).
+   recipe's default schedule, ``NoveltyTrainer.update`` (16 steps of 64;
+   ``--update`` sets another).
 2. ``--mixed-batches`` batches of 1,024 that are 75 % room 1 and 25 % room 0,
    each fitted the same way. Before the first and after each mixed batch,
    room 0's *excess novelty* over room 1 is measured on held-out frames
@@ -98,10 +100,13 @@ def run(
     batch: int,
     estimator_kwargs: dict | None = None,
     trainer_kwargs: dict | None = None,
+    update_kwargs: dict | None = None,
 ) -> dict:
     """The protocol for one estimator and seed (see the module docstring).
     ``estimator_kwargs`` / ``trainer_kwargs`` override the defaults (to measure
-    an older configuration against the current one)."""
+    an older configuration against the current one); ``update_kwargs`` go to
+    every :meth:`NoveltyTrainer.update` (its schedule: ``epochs``,
+    ``fraction``, ``minibatches``, ``batch_size``)."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     if name in CONFIGS:
@@ -111,14 +116,17 @@ def run(
     trainer = NoveltyTrainer(est, **(trainer_kwargs or {}))
     n_new = int(round(batch * NEW_ROOM_SHARE))
     t0 = time.perf_counter()
-    warm_logs = [trainer.update(data["room1"][i * batch : (i + 1) * batch], generator=gen) for i in range(warm)]
+    schedule = update_kwargs or {}
+    warm_logs = [
+        trainer.update(data["room1"][i * batch : (i + 1) * batch], generator=gen, **schedule) for i in range(warm)
+    ]
     curve, mixed_logs = [excess(est, data)], []
     old = data["room1"][warm * batch :]
     for i in range(mixed):
         obs = torch.cat(
             [old[i * (batch - n_new) : (i + 1) * (batch - n_new)], data["room0"][i * n_new : (i + 1) * n_new]]
         )
-        mixed_logs.append(trainer.update(obs[torch.randperm(batch, generator=gen)], generator=gen))
+        mixed_logs.append(trainer.update(obs[torch.randperm(batch, generator=gen)], generator=gen, **schedule))
         curve.append(excess(est, data))
     at = min(4, mixed)
     return {
@@ -129,7 +137,25 @@ def run(
         "losses_warm": [{k: v for k, v in log.items() if k.startswith("loss_")} for log in warm_logs],
         "losses_mixed": [{k: v for k, v in log.items() if k.startswith("loss_")} for log in mixed_logs],
         "seconds": time.perf_counter() - t0,
+        "steps_per_update": warm_logs[0]["steps"],
     }
+
+
+UPDATE_KEYS = {"epochs": int, "fraction": float, "minibatches": int, "batch_size": int}
+
+
+def parse_update(items: list[str]) -> dict:
+    """``--update epochs=1 fraction=0.5`` as ``NoveltyTrainer.update`` keywords."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in UPDATE_KEYS:
+            raise SystemExit(f"--update takes KEY=VALUE with KEY one of {sorted(UPDATE_KEYS)}, got {item!r}")
+        try:
+            out[key] = UPDATE_KEYS[key](value)
+        except ValueError:
+            raise SystemExit(f"--update {key} needs a {UPDATE_KEYS[key].__name__}, got {value!r}") from None
+    return out
 
 
 def summarize(runs: dict[str, dict[str, dict]], at: int) -> dict[str, dict[str, float]]:
@@ -161,7 +187,16 @@ def main(argv: list[str] | None = None) -> dict:
         "--cache", default=str(ROOT / "runs" / "familiarity_frames"), help="frame cache folder ('' for none)"
     )
     p.add_argument("--quick", action="store_true", help="3 warm batches of 256, 4 mixed: a smoke run")
+    p.add_argument(
+        "--update",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="the estimators' update schedule (NoveltyTrainer.update: epochs, fraction, minibatches, batch_size); "
+        "default: the recipe's, 4 epochs of a fresh 25 %% in 4 minibatches",
+    )
     args = p.parse_args(argv)
+    schedule = parse_update(args.update)
     if args.quick:
         args.warm_batches, args.mixed_batches, args.batch = 3, 4, 256
     if args.warm_batches < 1 or args.mixed_batches < 1 or args.batch < 4:
@@ -171,7 +206,15 @@ def main(argv: list[str] | None = None) -> dict:
     for seed in args.seeds:
         data = frames(seed, warm=args.warm_batches, mixed=args.mixed_batches, batch=args.batch, cache=cache)
         for name in args.estimators:
-            r = run(name, data, seed=seed, warm=args.warm_batches, mixed=args.mixed_batches, batch=args.batch)
+            r = run(
+                name,
+                data,
+                seed=seed,
+                warm=args.warm_batches,
+                mixed=args.mixed_batches,
+                batch=args.batch,
+                update_kwargs=schedule,
+            )
             res["runs"][name][str(seed)] = r
             at = min(4, args.mixed_batches)
             curve = " -> ".join(f"{e:.1f}" for e in r["excess"])
@@ -196,6 +239,7 @@ def main(argv: list[str] | None = None) -> dict:
         "held_out": HELD_OUT,
         "seeds": args.seeds,
         "quick": args.quick,
+        "update": schedule,
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "machine": platform.machine(),
