@@ -246,3 +246,24 @@ def test_finished_runs_are_exported_and_not_rerun(tmp_path, monkeypatch):
     monkeypatch.setattr(mod.subprocess, "run", lambda *a, **k: ran.append(a))
     assert mod.run_one(tmp_path / "runs", "montezuma", "ppo", 0, 2048, [], export=export) == "exported"
     assert mod.run_one(tmp_path / "runs", "montezuma", "ppo", 0, 4096, [], export=export) == "ran" and len(ran) == 1
+
+
+def test_a_lone_spike_is_clipped_and_said_so_a_high_curve_is_not(tmp_path, saved_figures):
+    """One arm's spike of a point would flatten every curve of its panel: the y-range leaves it out and the
+    title says so. A curve that rises far above the others over many points keeps the full range."""
+    frames = list(range(1000, 51000, 1000))
+    flat = [0.1 * (i % 5) for i in range(50)]
+    spike = [*flat[:30], 1e5, *flat[31:]]
+    high = [float(100 * i) for i in range(50)]
+    runs = [
+        _fake_run(tmp_path / "a", frames, flat, novelty="none"),
+        _fake_run(tmp_path / "b", frames, spike, novelty="rnd"),
+        _fake_run(tmp_path / "c", frames, high, novelty="bigan"),
+    ]
+    plot_runs(runs[:2], tmp_path / "spike.png", metrics=("train/binned_cells",), points=50)
+    plot_runs([runs[0], runs[2]], tmp_path / "high.png", metrics=("train/binned_cells",), points=50)
+    clipped, kept = saved_figures[0][0].axes[0], saved_figures[1][0].axes[0]
+    assert clipped.get_title() == "train/binned_cells (y clipped: a spike)"
+    lo, hi = clipped.get_ylim()
+    assert lo < 0.0 and 0.4 <= hi < 1.0  # the flat curves' 0-0.4 range, not the spike's 1e5
+    assert kept.get_title() == "train/binned_cells" and kept.get_ylim()[1] >= 4900.0

@@ -17,6 +17,7 @@ __all__ = [
     "plot_runs",
     "read_scalar",
     "redraw_run_pictures",
+    "spike_free_ylim",
 ]
 
 
@@ -110,6 +111,34 @@ def exploration_curves(run_dirs: list[str | Path]) -> tuple[str, ...]:
     return tuple(m for m in names if any(len(read_scalar(d, m)) for d in run_dirs))
 
 
+def spike_free_ylim(values: list[np.ndarray], *, share: float = 0.02, ratio: float = 5.0) -> tuple[float, float] | None:
+    """A panel's y-range without a lone spike, or ``None`` where it needs none.
+
+    ``values`` are a panel's drawn values (each arm's band edges). The range
+    is their ``share``-th to ``(1 - share)``-th quantiles, padded by a tenth,
+    when the full range is over ``ratio`` times that: one arm's spike of
+    a point or two (a logged ratio whose denominator came near zero, say) would otherwise flatten
+    every other curve of the panel to a line. A curve that really rises far
+    above the others spans many points and moves the quantiles too.
+
+    Examples:
+        >>> lo, hi = spike_free_ylim([np.r_[np.linspace(0, 1, 999), 1000.0]])
+        >>> round(lo, 2), round(hi, 2)
+        (-0.08, 1.08)
+        >>> spike_free_ylim([np.linspace(0, 1, 100)]) is None
+        True
+    """
+    v = np.concatenate([np.ravel(x) for x in values]) if values else np.array([])
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return None
+    lo, hi = np.quantile(v, [share, 1.0 - share])
+    span = hi - lo
+    if span <= 0 or v.max() - v.min() <= ratio * span:
+        return None
+    return float(lo - 0.1 * span), float(hi + 0.1 * span)
+
+
 def plot_runs(
     run_dirs: list[str | Path],
     out_png: str | Path,
@@ -139,6 +168,7 @@ def plot_runs(
     palette = list(plt.get_cmap("tab20").colors) if many_arms else [f"C{i}" for i in range(10)]
     colours = {label: palette[i % len(palette)] for i, label in enumerate(sorted(groups))}
     for ax, metric in zip(axes.flat, metrics):
+        drawn: list[np.ndarray] = []
         for label, dirs in sorted(groups.items()):
             curves = [c for c in (read_scalar(d, metric, max_frames) for d in dirs) if len(c)]
             if not curves:
@@ -152,8 +182,13 @@ def plot_runs(
             text = "\n".join(textwrap.wrap(f"{label} (n={len(curves)})", 80))
             ax.plot(grid, mean, label=text, color=colours[label])
             ax.fill_between(grid, mean - std, mean + std, alpha=0.25, color=colours[label])
+            drawn += [mean - std, mean + std]
         ax.set_xlabel("frames")
         ax.set_title(metric)
+        ylim = spike_free_ylim(drawn)
+        if ylim is not None:  # said in the title, so that nobody reads a clipped spike as the curve's top
+            ax.set_ylim(*ylim)
+            ax.set_title(f"{metric} (y clipped: a spike)")
         ax.grid(alpha=0.3)
         if ax.lines and not many_arms:  # with several arms the legend covers part of a panel: let curves show through
             many = len(ax.lines) > 5
