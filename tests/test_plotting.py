@@ -263,7 +263,7 @@ def test_a_lone_spike_is_clipped_and_said_so_a_high_curve_is_not(tmp_path, saved
     plot_runs(runs[:2], tmp_path / "spike.png", metrics=("train/binned_cells",), points=50)
     plot_runs([runs[0], runs[2]], tmp_path / "high.png", metrics=("train/binned_cells",), points=50)
     clipped, kept = saved_figures[0][0].axes[0], saved_figures[1][0].axes[0]
-    assert clipped.get_title() == "train/binned_cells (y clipped: a spike)"
+    assert clipped.get_title() == "train/binned_cells (y clipped to its 2-98 % range)"
     lo, hi = clipped.get_ylim()
     assert lo < 0.0 and 0.4 <= hi < 1.0  # the flat curves' 0-0.4 range, not the spike's 1e5
     assert kept.get_title() == "train/binned_cells" and kept.get_ylim()[1] >= 4900.0

@@ -188,7 +188,7 @@ def plot_runs(
         ylim = spike_free_ylim(drawn)
         if ylim is not None:  # said in the title, so that nobody reads a clipped spike as the curve's top
             ax.set_ylim(*ylim)
-            ax.set_title(f"{metric} (y clipped: a spike)")
+            ax.set_title(f"{metric} (y clipped to its 2-98 % range)")
         ax.grid(alpha=0.3)
         if ax.lines and not many_arms:  # with several arms the legend covers part of a panel: let curves show through
             many = len(ax.lines) > 5
