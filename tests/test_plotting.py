@@ -82,6 +82,18 @@ def test_resettable_runs_get_their_own_curve(tmp_path, saved_figures):
     assert _label(a) == "montezuma / ppo + bigan" and _label(b) == "montezuma / ppo + bigan / resettable"
     half = _fake_run(tmp_path / "half", frames, [0.0] * 4, novelty="bigan", resettable=True, memory_probability=0.5)
     assert _label(half) == "montezuma / ppo + bigan / resettable, 0.5 of resets"  # not one curve with every reset's arm
+    for rule, named in (("new_states", "new states"), (None, "new states"), ("goal_learned", "goal learned")):
+        cfg = {"memory_share_rule": rule} if rule else {}  # a config from before the rule was recorded: new_states
+        auto = _fake_run(
+            tmp_path / f"auto_{rule}",
+            frames,
+            [0.0] * 4,
+            novelty="bigan",
+            resettable=True,
+            memory_probability="auto",
+            **cfg,
+        )
+        assert _label(auto) == f"montezuma / ppo + bigan / resettable, adaptive share of resets ({named})"
     png = plot_runs([a, b], tmp_path / "c.png", metrics=("train/binned_cells", "train/rooms_visited"), points=4)
     assert png.is_file() and [p for _, p in saved_figures] == [png]
     panels = _panels(saved_figures[0][0])

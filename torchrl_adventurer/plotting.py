@@ -58,7 +58,8 @@ def _label(run_dir: Path) -> str:
         resets = ""
         if c.get("resettable"):
             p = c.get("memory_probability", 1.0)
-            rule = {
+            rule = {  # a config from before the rule was recorded ran new_states, the default then
+                "new_states": " (new states)",
                 "success_gap": " (success gap)",
                 "start_success": " (start success)",
                 "goal_learned": " (goal learned)",
