@@ -262,7 +262,8 @@ def test_finished_runs_are_exported_and_not_rerun(tmp_path, monkeypatch):
 
 def test_a_lone_spike_is_clipped_and_said_so_a_high_curve_is_not(tmp_path, saved_figures):
     """One arm's spike of a point would flatten every curve of its panel: the y-range leaves it out and the
-    title says so. A curve that rises far above the others over many points keeps the full range."""
+    title says so. A curve that rises far above the others over many points, or the same rare values in two
+    arms, keep the full range."""
     frames = list(range(1000, 51000, 1000))
     flat = [0.1 * (i % 5) for i in range(50)]
     spike = [*flat[:30], 1e5, *flat[31:]]
@@ -275,7 +276,16 @@ def test_a_lone_spike_is_clipped_and_said_so_a_high_curve_is_not(tmp_path, saved
     plot_runs(runs[:2], tmp_path / "spike.png", metrics=("train/binned_cells",), points=50)
     plot_runs([runs[0], runs[2]], tmp_path / "high.png", metrics=("train/binned_cells",), points=50)
     clipped, kept = saved_figures[0][0].axes[0], saved_figures[1][0].axes[0]
-    assert clipped.get_title() == "train/binned_cells (y clipped to its 2-98 % range)"
+    assert clipped.get_title() == "train/binned_cells (y clipped: one arm's spike)"
     lo, hi = clipped.get_ylim()
     assert lo < 0.0 and 0.4 <= hi < 1.0  # the flat curves' 0-0.4 range, not the spike's 1e5
     assert kept.get_title() == "train/binned_cells" and kept.get_ylim()[1] >= 4900.0
+    # a sparse reward's rare returns in two arms are values, not one arm's spike: the full range stays
+    plot_runs(
+        [runs[1], _fake_run(tmp_path / "d", frames, spike, novelty="vae")],
+        tmp_path / "two.png",
+        metrics=("train/binned_cells",),
+        points=50,
+    )
+    both = saved_figures[2][0].axes[0]
+    assert both.get_title() == "train/binned_cells" and both.get_ylim()[1] >= 1e5

@@ -112,24 +112,33 @@ def exploration_curves(run_dirs: list[str | Path]) -> tuple[str, ...]:
     return tuple(m for m in names if any(len(read_scalar(d, m)) for d in run_dirs))
 
 
-def spike_free_ylim(values: list[np.ndarray], *, share: float = 0.02, ratio: float = 5.0) -> tuple[float, float] | None:
-    """A panel's y-range without a lone spike, or ``None`` where it needs none.
+def spike_free_ylim(
+    arms: list[np.ndarray], *, share: float = 0.02, ratio: float = 5.0, far: float = 5.0, points: int = 3
+) -> tuple[float, float] | None:
+    """A panel's y-range without one arm's lone spike, or ``None`` where it needs none.
 
-    ``values`` are a panel's drawn values (each arm's band edges). The range
-    is their ``share``-th to ``(1 - share)``-th quantiles, padded by a tenth,
-    when the full range is over ``ratio`` times that: one arm's spike of
-    a point or two (a logged ratio whose denominator came near zero, say) would otherwise flatten
-    every other curve of the panel to a line. A curve that really rises far
-    above the others spans many points and moves the quantiles too.
+    ``arms`` holds each arm's drawn values, ``[edges, grid points]`` (its
+    band's lower and upper edges). The bulk of the panel is the ``share``-th
+    to ``(1 - share)``-th quantiles of all of them; a value more than
+    ``far`` times the bulk's span beyond it is far off. The panel is clipped
+    only when its full range is over ``ratio`` times the bulk's and every
+    far value lies in one arm, at ``points`` grid points or fewer: a spike
+    of a point or two (a logged ratio whose denominator came near zero, say)
+    would otherwise flatten every other curve of the panel to a line. The
+    range is then that of every other value, padded by 5 %. Rare values in
+    several arms (a sparse reward's returns) or a curve that rises far above
+    the others over many points keep the full range.
 
     Examples:
-        >>> lo, hi = spike_free_ylim([np.r_[np.linspace(0, 1, 999), 1000.0]])
-        >>> round(lo, 2), round(hi, 2)
-        (-0.08, 1.08)
-        >>> spike_free_ylim([np.linspace(0, 1, 100)]) is None
+        >>> flat = np.tile(np.linspace(0, 1, 50), (2, 1))
+        >>> spike = flat.copy(); spike[:, 20] = 1000.0
+        >>> spike_free_ylim([flat, spike])
+        (-0.05, 1.05)
+        >>> spike_free_ylim([spike, spike]) is None  # the same spike in two arms: a real value, kept
         True
     """
-    v = np.concatenate([np.ravel(x) for x in values]) if values else np.array([])
+    values = [np.atleast_2d(np.asarray(a, float)) for a in arms]
+    v = np.concatenate([a.ravel() for a in values]) if values else np.array([])
     v = v[np.isfinite(v)]
     if v.size == 0:
         return None
@@ -137,7 +146,14 @@ def spike_free_ylim(values: list[np.ndarray], *, share: float = 0.02, ratio: flo
     span = hi - lo
     if span <= 0 or v.max() - v.min() <= ratio * span:
         return None
-    return float(lo - 0.1 * span), float(hi + 0.1 * span)
+    near_lo, near_hi = lo - far * span, hi + far * span
+    off = [np.any((a < near_lo) | (a > near_hi), axis=0) for a in values]  # per arm: grid points far off
+    spiking = [n for n in (int(o.sum()) for o in off) if n]
+    if len(spiking) != 1 or spiking[0] > points:
+        return None
+    kept = v[(v >= near_lo) & (v <= near_hi)]
+    pad = 0.05 * (kept.max() - kept.min())
+    return round(float(kept.min() - pad), 12), round(float(kept.max() + pad), 12)
 
 
 def plot_runs(
@@ -169,7 +185,7 @@ def plot_runs(
     palette = list(plt.get_cmap("tab20").colors) if many_arms else [f"C{i}" for i in range(10)]
     colours = {label: palette[i % len(palette)] for i, label in enumerate(sorted(groups))}
     for ax, metric in zip(axes.flat, metrics):
-        drawn: list[np.ndarray] = []
+        drawn: list[np.ndarray] = []  # each arm's band edges
         for label, dirs in sorted(groups.items()):
             curves = [c for c in (read_scalar(d, metric, max_frames) for d in dirs) if len(c)]
             if not curves:
@@ -183,13 +199,13 @@ def plot_runs(
             text = "\n".join(textwrap.wrap(f"{label} (n={len(curves)})", 80))
             ax.plot(grid, mean, label=text, color=colours[label])
             ax.fill_between(grid, mean - std, mean + std, alpha=0.25, color=colours[label])
-            drawn += [mean - std, mean + std]
+            drawn.append(np.stack([mean - std, mean + std]))
         ax.set_xlabel("frames")
         ax.set_title(metric)
         ylim = spike_free_ylim(drawn)
         if ylim is not None:  # said in the title, so that nobody reads a clipped spike as the curve's top
             ax.set_ylim(*ylim)
-            ax.set_title(f"{metric} (y clipped to its 2-98 % range)")
+            ax.set_title(f"{metric} (y clipped: one arm's spike)")
         ax.grid(alpha=0.3)
         if ax.lines and not many_arms:  # with several arms the legend covers part of a panel: let curves show through
             many = len(ax.lines) > 5
