@@ -21,7 +21,7 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "rnd_episodic": "multiroom / ppo + rnd x episodic",
     "adventurer_episodic": "multiroom / ppo + bigan x episodic",
     "adventurer_e3b": "multiroom / ppo + bigan x episodic (E3B's embedding)",
-    "adventurer_reset_auto": "multiroom / ppo + bigan / resettable, adaptive share of resets",
+    "adventurer_reset_auto": "multiroom / ppo + bigan / resettable, adaptive share of resets (new states)",
     "adventurer_reset_success": "multiroom / ppo + bigan / resettable, adaptive share of resets (success gap)",
     "adventurer_reset_start": "multiroom / ppo + bigan / resettable, adaptive share of resets (start success)",
     "adventurer_reset_learned": "multiroom / ppo + bigan / resettable, adaptive share of resets (goal learned)",
