@@ -113,7 +113,7 @@ def exploration_curves(run_dirs: list[str | Path]) -> tuple[str, ...]:
 
 
 def spike_free_ylim(
-    arms: list[np.ndarray], *, share: float = 0.02, ratio: float = 5.0, far: float = 5.0, points: int = 3
+    arms: list[np.ndarray], *, share: float = 0.02, far: float = 5.0, points: int = 3
 ) -> tuple[float, float] | None:
     """A panel's y-range without one arm's lone spike, or ``None`` where it needs none.
 
@@ -121,10 +121,10 @@ def spike_free_ylim(
     band's lower and upper edges). The bulk of the panel is the ``share``-th
     to ``(1 - share)``-th quantiles of all of them; a value more than
     ``far`` times the bulk's span beyond it is far off. The panel is clipped
-    only when its full range is over ``ratio`` times the bulk's and every
-    far value lies in one arm, at ``points`` grid points or fewer: a spike
-    of a point or two (a logged ratio whose denominator came near zero, say)
-    would otherwise flatten every other curve of the panel to a line. The
+    only when some values are far off and all of them lie in one arm, at
+    ``points`` grid points or fewer: a spike of a point or two (a logged
+    ratio whose denominator came near zero, say) would otherwise flatten
+    every other curve of the panel to a line. The
     range is then that of every other value, padded by 5 %. Rare values in
     several arms (a sparse reward's returns) or a curve that rises far above
     the others over many points keep the full range.
@@ -144,7 +144,7 @@ def spike_free_ylim(
         return None
     lo, hi = np.quantile(v, [share, 1.0 - share])
     span = hi - lo
-    if span <= 0 or v.max() - v.min() <= ratio * span:
+    if span <= 0:
         return None
     near_lo, near_hi = lo - far * span, hi + far * span
     off = [np.any((a < near_lo) | (a > near_hi), axis=0) for a in values]  # per arm: grid points far off
