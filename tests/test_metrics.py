@@ -88,6 +88,45 @@ def test_fetch_object_metrics_by_hand():
     assert out["train/object_cells"] == len(cells)
 
 
+def test_hand_turn_metrics_by_hand():
+    # 2 envs x 2 steps; env 0's episode ends at step 1 having turned 100 degrees, env 1's at step 1 having turned 30
+    rotation = torch.tensor([[0.5, 1.75], [0.1, 0.52]])
+    turn = torch.tensor(  # Euler angles of the turn from the start: 30-degree cells (0, 0, 0), (3, 0, 0), (-1, 0, 0)
+        [[[0.1, 0.0, 0.0], [1.7, 0.0, 0.0]], [[0.1, 0.1, 0.1], [-0.2, 0.0, 0.0]]]
+    )
+    nxt = {
+        "object_turn": turn,
+        "object_rotation": rotation,
+        "done": torch.tensor([[False, True], [False, True]]).unsqueeze(-1),
+        "episode_reward": torch.zeros(2, 2, 1),
+    }
+    metrics = ExplorationMetrics()
+    out = metrics(TensorDict({"next": nxt}, [2, 2]))
+    assert out["train/object_turned_rate"] == 0.5  # only env 0 passed a quarter turn
+    assert out["train/turn_cells"] == 3
+    again = ExplorationMetrics()
+    again.load_state_dict(metrics.state_dict())  # the cells and their step counts survive a checkpoint
+    assert again.turn_cells == metrics.turn_cells == {(0, 0, 0): 2, (3, 0, 0): 1, (-1, 0, 0): 1}
+
+
+def test_hand_env_reports_the_blocks_turn_from_the_episode_start():
+    from torchrl_adventurer.envs.robotics import rotation_angle
+
+    env = make_env("hand_manipulate_block", num_envs=1)
+    td = env.rollout(110, break_when_any_done=False)  # one 100-step episode and the start of the next
+    rotation = td["next", "object_rotation"].reshape(-1)
+    assert (rotation[1:100] >= rotation[:99]).all() and rotation[99] > 0  # a running maximum within the episode
+    assert rotation[100] < rotation[99]  # counted afresh from the next episode's start
+    # the turn's own angle is the block's angle from its start orientation, at most the running maximum
+    quat = td["next", "observation"][..., -4:].reshape(-1, 4).double().numpy()  # achieved_goal's quaternion
+    start = td["observation"].reshape(110, -1)[0, -4:].double().numpy()
+    euler = td["next", "object_turn"].reshape(-1, 3)
+    assert euler.shape == (110, 3) and torch.isfinite(euler).all()
+    angles = torch.tensor([rotation_angle(q, start) for q in quat[:100]])
+    assert torch.allclose(angles.cummax(0).values.float(), rotation[:100], atol=1e-5)
+    assert "object_turn" not in make_env("fetch_pick_and_place", num_envs=1).reset()
+
+
 def test_fetch_env_reports_displacement_from_the_episode_start():
     env = make_env("fetch_pick_and_place", num_envs=1)
     td = env.rollout(60)  # one 50-step episode and the start of the next

@@ -25,6 +25,8 @@ IS_SUCCESS = "is_success"  #: robotics and MiniGrid: the step reached the goal
 OBJECT_POSITION = "object_position"  #: robotics: the object's (x, y, z)
 OBJECT_DISPLACEMENT = "object_displacement"  #: robotics: furthest distance from its start this episode
 GRIPPER_POSITION = "gripper_position"  #: Fetch: the gripper's (x, y, z)
+OBJECT_TURN = "object_turn"  #: Hand: the block's rotation from its start this episode, as Euler angles (radians)
+OBJECT_ROTATION = "object_rotation"  #: Hand: largest angle (radians) the block has turned from its start this episode
 EPISODE_REWARD = "episode_reward"  #: RewardSum of the game score
 
 # ---- the intrinsic stream

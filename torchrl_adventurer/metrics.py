@@ -14,6 +14,8 @@ __all__ = [
     "DIAGNOSTICS",
     "OBJECT_BIN",
     "OBJECT_MOVED",
+    "OBJECT_TURNED",
+    "TURN_BIN",
     "ExplorationMetrics",
     "Familiarity",
     "ProgressPostfix",
@@ -28,6 +30,11 @@ CELL_BIN = 8
 OBJECT_BIN = 0.02
 #: displacement (metres) from its start above which an object counts as moved
 OBJECT_MOVED = 0.02
+#: angle (radians) from its start orientation above which the Hand's block counts as turned: a quarter
+#: turn, past the wobble of a hand that moves at random (the HandManipulateBlock grid's random arm gives its rate)
+OBJECT_TURNED = torch.pi / 2
+#: side (radians) of the bins of the Euler angles of the Hand's block's turn: 30 degrees, 12 x 6 x 12 cells
+TURN_BIN = torch.pi / 6
 
 
 def exploration_metrics(env: str) -> tuple[str, ...]:
@@ -197,6 +204,14 @@ class ExplorationMetrics:
     has been in; on Fetch, ``train/gripper_cells``, the same for the gripper.
     ``object_cells`` / ``gripper_cells`` count the steps spent in each cube
     (the coverage picture, :func:`~torchrl_adventurer.maps.plot_fetch_coverage`).
+    On the Hand tasks, whose goal is an orientation (from ``object_rotation``
+    / ``object_turn``): ``train/object_turned_rate``, the share of the batch's
+    ended episodes in which the block turned more than a quarter turn
+    (``OBJECT_TURNED``) from its start, and ``train/turn_cells``, the distinct
+    30-degree cells (``TURN_BIN``) of the Euler angles of its turn from its
+    start. The start and the goal orientations are uniformly random, so it is
+    the turn, not the orientation, that tells how much of what the task asks
+    the policy has produced.
     """
 
     def __init__(self):
@@ -206,6 +221,7 @@ class ExplorationMetrics:
         self.binned: dict[tuple[int, int, int], int] = {}  # Montezuma: steps spent in each (room, x // 8, y // 8)
         self.object_cells: dict[tuple[int, int, int], int] = {}  # robotics: steps the object spent in each 2 cm cube
         self.gripper_cells: dict[tuple[int, int, int], int] = {}  # Fetch: steps the gripper spent in each
+        self.turn_cells: dict[tuple[int, int, int], int] = {}  # Hand: steps the block's turn spent in each
         self.key_pickups = 0
         self.doors_opened = 0
 
@@ -216,6 +232,7 @@ class ExplorationMetrics:
             "binned": _counted(self.binned),
             "object_cells": _counted(self.object_cells),
             "gripper_cells": _counted(self.gripper_cells),
+            "turn_cells": _counted(self.turn_cells),
             "key_pickups": self.key_pickups,
             "doors_opened": self.doors_opened,
             "visits": [[x, y, n] for (x, y), n in sorted(self.visits.items())],
@@ -227,6 +244,7 @@ class ExplorationMetrics:
         self.binned = _uncounted(state.get("binned", ()))
         self.object_cells = _uncounted(state.get("object_cells", ()))
         self.gripper_cells = _uncounted(state.get("gripper_cells", ()))
+        self.turn_cells = _uncounted(state.get("turn_cells", ()))
         self.key_pickups = int(state.get("key_pickups", 0))
         self.doors_opened = int(state.get("doors_opened", 0))
         self.visits = {(x, y): n for x, y, n in state.get("visits", ())}
@@ -243,6 +261,9 @@ class ExplorationMetrics:
             if K.OBJECT_DISPLACEMENT in nxt.keys():
                 moved = nxt.get(K.OBJECT_DISPLACEMENT).reshape(done.shape)[done] > OBJECT_MOVED
                 out["train/object_moved_rate"] = float(moved.float().mean())
+            if K.OBJECT_ROTATION in nxt.keys():
+                turned = nxt.get(K.OBJECT_ROTATION).reshape(done.shape)[done] > OBJECT_TURNED
+                out["train/object_turned_rate"] = float(turned.float().mean())
         if K.OBJECT_POSITION in nxt.keys():
             _count(
                 self.object_cells,
@@ -255,6 +276,10 @@ class ExplorationMetrics:
                 torch.div(nxt.get(K.GRIPPER_POSITION).reshape(-1, 3), OBJECT_BIN, rounding_mode="floor").long(),
             )
             out["train/gripper_cells"] = float(len(self.gripper_cells))
+        if K.OBJECT_TURN in nxt.keys():
+            turns = torch.div(nxt.get(K.OBJECT_TURN).reshape(-1, 3), TURN_BIN, rounding_mode="floor").long()
+            _count(self.turn_cells, turns)
+            out["train/turn_cells"] = float(len(self.turn_cells))
         if K.RESET_FROM_MEMORY in nxt.keys():
             flags = nxt.get(K.RESET_FROM_MEMORY).reshape(done.shape)
             # the share of the batch's steps taken in episodes that started from the memory: the premise's

@@ -129,13 +129,16 @@ def task_spec(name: str, *, minigrid_obs: str = "pixels") -> TaskSpec:
     if name in ATARI_GAMES or name.startswith("ALE/"):
         return TaskSpec("atari", K.PIXELS, True, 1, True)
     if name in ROBOTICS_TASKS or name.startswith(("Fetch", "Hand")):
+        # the Hand's goal is an orientation: how often the block turned a quarter turn, and how many turns it took
+        hand = ROBOTICS_TASKS.get(name, name).startswith("Hand")
+        turns = ("train/object_turned_rate", "train/turn_cells") if hand else ()
         return TaskSpec(
             "robotics",
             K.OBSERVATION,
             False,
             None,
             False,
-            ("train/object_moved_rate", "train/object_cells", "train/success_rate", "eval/success"),
+            ("train/object_moved_rate", "train/object_cells", *turns, "train/success_rate", "eval/success"),
         )
     if minigrid:
         return TaskSpec(
@@ -172,7 +175,7 @@ def _gym_env(
         K.IS_SUCCESS: (),
         K.OBJECT_POSITION: (3,),
         K.OBJECT_DISPLACEMENT: (),
-        **({K.GRIPPER_POSITION: (3,)} if env.fetch else {}),
+        **({K.GRIPPER_POSITION: (3,)} if env.fetch else {K.OBJECT_TURN: (3,), K.OBJECT_ROTATION: ()}),
     }
     return env, info
 

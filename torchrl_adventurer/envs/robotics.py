@@ -8,7 +8,7 @@ import numpy as np
 from .._compat import elapsed_steps, robot_obs, set_elapsed_steps
 from .snapshot import check_snapshot_env, gym_env_id, mujoco_state, set_mujoco_state
 
-__all__ = ["ROBOTICS_TASKS", "FlatGoalObservation", "make_robotics_gym"]
+__all__ = ["ROBOTICS_TASKS", "FlatGoalObservation", "make_robotics_gym", "rotation_angle"]
 
 ROBOTICS_TASKS = {
     "fetch_pick_and_place": "FetchPickAndPlace-v4",
@@ -27,7 +27,14 @@ class FlatGoalObservation(gym.ObservationWrapper):
     where the episode started it (metres). In FetchPickAndPlace a random arm
     rarely touches the cube; a moved object is the first sign of exploration.
     On the Fetch tasks ``info`` carries ``gripper_position`` too (the first 3
-    values of Fetch's ``observation``, ``grip_pos``): where the arm went."""
+    values of Fetch's ``observation``, ``grip_pos``): where the arm went. On
+    the Hand tasks, whose goal is an orientation, ``info`` carries
+    ``object_turn``, the rotation from the block's orientation at the
+    episode's start to its orientation now (Euler angles of the quaternions
+    in ``achieved_goal[3:7]``), and ``object_rotation``, the largest angle it
+    has turned from there (radians). The start orientation is uniformly
+    random and so is the goal's, so the turn is what the policy has to
+    produce."""
 
     KEYS = ("observation", "desired_goal", "achieved_goal")
 
@@ -39,6 +46,10 @@ class FlatGoalObservation(gym.ObservationWrapper):
         dim = sum(int(np.prod(space[k].shape)) for k in self.KEYS)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
         self.fetch = gym_env_id(self.env).startswith("Fetch")
+        if not self.fetch:
+            from gymnasium_robotics.utils import rotations  # the envs' own (w, x, y, z) convention
+
+            self._rot = rotations
 
     def observation(self, obs):
         return np.concatenate([np.asarray(obs[k], np.float32).ravel() for k in self.KEYS])
@@ -51,6 +62,14 @@ class FlatGoalObservation(gym.ObservationWrapper):
         info = {**info, "object_position": pos, "object_displacement": np.float32(self._moved)}
         if self.fetch:
             info["gripper_position"] = np.asarray(obs["observation"], np.float32).ravel()[:3]
+        else:
+            quat = np.asarray(obs["achieved_goal"], np.float64).ravel()[3:7]
+            if start:
+                self._start_quat, self._turned = quat.copy(), 0.0
+            self._turned = max(self._turned, rotation_angle(quat, self._start_quat))
+            turn = self._rot.quat_mul(self._rot.quat_conjugate(self._start_quat), quat)
+            info["object_turn"] = self._rot.quat2euler(turn).astype(np.float32)
+            info["object_rotation"] = np.float32(self._turned)
         return info
 
     def reset(self, **kwargs):
@@ -88,6 +107,18 @@ class FlatGoalObservation(gym.ObservationWrapper):
         obs = robot_obs(u)
         self._track(obs, {}, start=True)  # displacement counts from the restored state
         return self.observation(obs)
+
+
+def rotation_angle(q: np.ndarray, q0: np.ndarray) -> float:
+    """The angle (radians, in [0, pi]) of the rotation from unit quaternion ``q0`` to ``q``.
+
+    >>> half_turn_about_x = np.array([0.0, 1.0, 0.0, 0.0])
+    >>> round(rotation_angle(half_turn_about_x, np.array([1.0, 0.0, 0.0, 0.0])), 4)
+    3.1416
+    >>> rotation_angle(-half_turn_about_x, half_turn_about_x)  # q and -q: the same orientation
+    0.0
+    """
+    return float(2.0 * np.arccos(np.clip(abs(np.dot(q, q0)), 0.0, 1.0)))
 
 
 def _time_limit(env: gym.Env):
