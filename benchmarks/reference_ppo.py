@@ -7,7 +7,7 @@
         --out runs/reference_ppo
     .venv/bin/python benchmarks/reference_ppo.py random --env FetchReach-v4 --episodes 200   # the floor
     .venv/bin/python benchmarks/reference_ppo.py compare --env FetchReach-v4 --root runs/reference_ppo \\
-        --json results/reference_ppo/fetch_reach.json
+        --json results/reference_ppo/fetch_reach.json --floor results/reference_ppo/fetch_reach_random.json
 
 stable-baselines3 is not part of the project: the ``sb3`` command runs in its own venv and imports
 nothing of this package (none of its code is here). Its PPO runs with its documented defaults for
@@ -240,6 +240,10 @@ def _plot(report: dict, path: Path) -> None:
         n = len(report["arms"][arm]["seeds"])
         ax.plot(xs, mid, label=f"{label}, {n} seed{'s' if n > 1 else ''}")
         ax.fill_between(xs, lo, hi, alpha=0.25)
+    if "random_floor" in report:
+        f = report["random_floor"]
+        label = f"uniform-random actions ({f['episodes']} episodes)"
+        ax.axhline(f["success"], color="gray", ls="--", lw=1, label=label)
     ax.set_xlabel("frames")
     ax.set_ylabel("training success (IQM, 95 % CI)")
     ax.set_ylim(-0.02, 1.02)
@@ -265,9 +269,19 @@ OURS_SETTINGS = (
 )
 
 
-def compare(env_id: str, root: Path, width: int, out_json: Path, *, ours: dict[str, Path] | None = None) -> dict:
+def compare(
+    env_id: str,
+    root: Path,
+    width: int,
+    out_json: Path,
+    *,
+    ours: dict[str, Path] | None = None,
+    floor: Path | None = None,
+) -> dict:
     """SB3's runs under ``root / "sb3"`` beside ours: ``root / "ours"``, or each folder of ``ours``
-    (label -> folder of ``seed*`` recipe runs, e.g. our PPO under several settings)."""
+    (label -> folder of ``seed*`` recipe runs, e.g. our PPO under several settings). ``floor``: the
+    JSON of ``reference_ppo.py random`` (on this task's success test), drawn and recorded as the
+    uniform-random floor."""
     import numpy as np
     import torch
     from torchrl.collectors import bootstrap_estimate
@@ -293,6 +307,10 @@ def compare(env_id: str, root: Path, width: int, out_json: Path, *, ours: dict[s
     frames = max(p[-1][0] for runs in points.values() for p in runs.values())  # both arms on one grid of windows
     curves = {arm: {name: _binned(p, width, frames) for name, p in runs.items()} for arm, runs in points.items()}
     report = {"env": env_id, "frames": frames, "bin": width, "arms": {}}
+    if floor is not None:
+        report["random_floor"] = json.loads(floor.read_text())
+        if not {"env", "episodes", "success"} <= set(report["random_floor"]):
+            raise SystemExit(f"--floor {floor}: not the JSON of `reference_ppo.py random` (env, episodes, success)")
     for arm, seeds in curves.items():
         matrix = np.array([[np.nan if v is None else v for v in c] for c in seeds.values()], dtype=float)
         per_bin = [iqm_ci(col[~np.isnan(col)]) if (~np.isnan(col)).any() else None for col in matrix.T]
@@ -339,6 +357,7 @@ def main(argv: list[str] | None = None) -> None:
         metavar="LABEL=DIR",
         help="our arms, each a folder of seed* runs (default: ROOT/ours, labelled ours)",
     )
+    c.add_argument("--floor", type=Path, default=None, help="the JSON of `reference_ppo.py random`: drawn and recorded")
     args = p.parse_args(argv)
     if args.cmd == "random":
         print(
@@ -352,7 +371,8 @@ def main(argv: list[str] | None = None) -> None:
             if bad:
                 raise SystemExit(f"--ours takes LABEL=DIR, got {', '.join(bad)}")
             ours = {label: Path(folder) for label, folder in (a.split("=", 1) for a in args.ours)}
-        print(json.dumps(compare(args.env, args.root, args.bin, args.json, ours=ours)["arms"], indent=1))
+        report = compare(args.env, args.root, args.bin, args.json, ours=ours, floor=args.floor)
+        print(json.dumps(report["arms"], indent=1))
         return
     if args.cmd == "sb3" and args.extra:
         raise SystemExit(f"sb3 runs with its documented defaults and takes no overrides, got {' '.join(args.extra)}")

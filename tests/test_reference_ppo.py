@@ -33,6 +33,13 @@ def test_compare_reads_both_kinds_of_run_and_reports_per_window_iqm(ref, tmp_pat
     assert json.loads((tmp_path / "out.json").read_text())["bin"] == 10 and (tmp_path / "out.png").is_file()
     with pytest.raises(SystemExit, match="no sb3 runs"):
         ref.compare("FetchReach-v4", tmp_path / "empty", 10, tmp_path / "x.json")
+    floor = tmp_path / "random.json"
+    floor.write_text(json.dumps({"env": "FetchReach-v4", "episodes": 200, "success": 0.005}))
+    report = ref.compare("FetchReach-v4", tmp_path, 10, tmp_path / "out.json", floor=floor)
+    assert report["random_floor"]["success"] == 0.005  # recorded beside the arms (and drawn)
+    floor.write_text(json.dumps({"success": 0.005}))
+    with pytest.raises(SystemExit, match="not the JSON of `reference_ppo.py random`"):
+        ref.compare("FetchReach-v4", tmp_path, 10, tmp_path / "out.json", floor=floor)
 
 
 def test_compare_takes_several_of_our_arms_and_records_their_settings(ref, tmp_path):
