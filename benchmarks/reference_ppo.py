@@ -212,7 +212,10 @@ def _batches_ours(run: Path) -> list[tuple[int, float]]:
 
 
 def _binned(points: list[tuple[int, float]], width: int, frames: int) -> list[float | None]:
-    bins: list[list[float]] = [[] for _ in range(-(-frames // width))]
+    """Mean value of the points of each ``width``-frame window up to ``frames``; the last window takes
+    a remainder of under half a window (a 1,000,448-frame run has 50 windows of 20k, not a 51st of
+    448 frames that one batch or a few episodes would fill)."""
+    bins: list[list[float]] = [[] for _ in range(max(1, round(frames / width)))]
     for step, value in points:
         bins[min(max(step - 1, 0) // width, len(bins) - 1)].append(value)
     return [sum(b) / len(b) if b else None for b in bins]
@@ -233,7 +236,7 @@ def _plot(report: dict, path: Path) -> None:
             else f"ours (PPO, novelty=none){'' if arm == 'ours' else ', ' + arm}"
         )
         rows = report["arms"][arm]["iqm_ci"]
-        xs = [min((i + 1) * width, report["frames"]) for i, r in enumerate(rows) if r is not None]
+        xs = [report["frames"] if i == len(rows) - 1 else (i + 1) * width for i, r in enumerate(rows) if r is not None]
         mid = [r[0] for r in rows if r is not None]
         lo = [r[1] for r in rows if r is not None]
         hi = [r[2] for r in rows if r is not None]
