@@ -345,8 +345,12 @@ def evaluate_from_start(
     policy = None
     if cfg.get("policy", "ppo") != "random":
         task = task_spec(cfg["env"], minigrid_obs=kwargs["minigrid_obs"])
-        policy = make_models(
-            env.observation_spec, env.action_spec, image_key=task.obs_key if task.image else None
+        policy = make_models(  # as the run built it: its config records the resolved settings
+            env.observation_spec,
+            env.action_spec,
+            image_key=task.obs_key if task.image else None,
+            obs_norm=bool(cfg.get("policy_obs_norm")),
+            policy_scale=cfg.get("policy_scale", "state"),
         ).actor
         saved = load_checkpoint(run / "checkpoint.pt") if saved is None else saved
         policy.load_state_dict(saved.get("parts", saved)["actor"])  # (top level: before the Checkpointer)

@@ -411,3 +411,19 @@ def test_memory_says_where_a_montezuma_runs_memory_stood(tmp_path):
     (tmp_path / "plain" / "config.json").write_text(json.dumps({**config, "resettable": False}))
     with pytest.raises(ValueError, match="is not a resettable Montezuma run"):
         mod.memory_rooms(tmp_path / "plain")
+
+
+def test_a_robotics_run_is_evaluated_with_the_policy_it_trained(tmp_path):
+    """``evaluate`` builds the policy from the run's config: a robotics run normalises its observations
+    (``policy_obs_norm``, the task's default) and may hold a state-independent scale (``policy_scale``), and
+    its checkpoint's weights load only into that policy."""
+    mod = _exploration()
+    run = ["run", "--quick", "--env", "fetch_pick_and_place", "--seeds", "0", "--methods", "ppo", "--root"]
+    quick = ["policy_scale=parameter", "pictures=false", "ppo_epochs=1", "num_minibatches=2", "total_frames=512"]
+    assert mod.main([*run, str(tmp_path), "--export", "", *quick]) == {"ppo/seed0": "ran"}
+    cfg = json.loads((mod.run_dir(tmp_path, "fetch_pick_and_place", "ppo", 0) / "config.json").read_text())
+    assert cfg["policy_obs_norm"] is True and cfg["policy_scale"] == "parameter"
+    result = mod.evaluate_from_start(
+        mod.run_dir(tmp_path, "fetch_pick_and_place", "ppo", 0), episodes_per_env=1, num_envs=2
+    )
+    assert result["episodes"] == 2 and 0.0 <= result["eval/start_success"] <= 1.0

@@ -82,6 +82,26 @@ def test_policy_obs_norm_is_one_normaliser_that_actor_and_critic_share():
     assert observation_norms(make_models(env.observation_spec, env.action_spec, image_key=None).actor) == []
 
 
+def test_policy_scale_parameter_is_one_learned_scale_per_action_dimension_whatever_the_state():
+    env = make_env("fetch_pick_and_place", seed=0)
+    torch.manual_seed(0)
+    td = env.rollout(20)
+    env.close()
+    actor = make_models(env.observation_spec, env.action_spec, image_key=None, policy_scale="parameter").actor
+    (scale,) = [p for name, p in actor.named_parameters() if name.endswith("state_independent_scale")]
+    assert scale.shape == env.action_spec.shape[-1:] and torch.equal(scale, torch.zeros_like(scale))
+    dist = actor.get_dist(td.clone())
+    assert torch.allclose(dist.scale, torch.ones_like(dist.scale))  # exp(0): scale 1 at the start, every state
+    with torch.no_grad():
+        scale.copy_(torch.tensor([0.0, -1.0, -2.0, -3.0]))
+    want = torch.tensor([0.0, -1.0, -2.0, -3.0]).exp().expand(20, 4)
+    assert torch.allclose(actor.get_dist(td.clone()).scale, want)  # the state does not move it
+    state = make_models(env.observation_spec, env.action_spec, image_key=None).actor.get_dist(td.clone()).scale
+    assert not torch.allclose(state[0], state[-1])  # the default: the MLP's output, one scale per state
+    with pytest.raises(ValueError, match="policy_scale='fixed': expected 'state' or 'parameter'"):
+        make_models(env.observation_spec, env.action_spec, image_key=None, policy_scale="fixed")
+
+
 def test_bfloat16_trunk_returns_float32_features_close_to_the_float32_trunks():
     """ImageTrunk(compute_dtype=bfloat16): the same weights, the convs under
     autocast; float32 features within bfloat16's rounding of the float32 trunk's,

@@ -70,6 +70,7 @@ GROUPS = {
         "critic_coef",
         "max_grad_norm",
         "policy_obs_norm",
+        "policy_scale",
     ),
     "logging": (
         "output_dir",
@@ -289,6 +290,10 @@ class PPOConfig:
     policy_obs_norm: bool | None = None
     """vector observations (robotics): the policy and the critic normalise the observation
     per feature by running statistics, folded in after each update (SB3's ``VecNormalize``)"""
+    policy_scale: Literal["state", "parameter"] = "state"
+    """continuous actions (robotics): ``state``, the policy's MLP outputs the action's scale beside its
+    location; ``parameter``, a learned scale per action dimension that does not depend on the state
+    (stable-baselines3's, CleanRL's and TorchRL's PPO MuJoCo example's)"""
     # ---- logging, evaluation, checkpoints
     output_dir: str = "runs/adventurer"
     logger: Literal["csv", "tensorboard", "wandb"] = "csv"

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModuleBase
+from tensordict.nn import AddStateIndependentNormalScale, NormalParamExtractor, TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torch.distributions import Categorical
@@ -147,6 +147,7 @@ def make_models(
     image_key: NestedKey | None = None,
     hidden: int = 256,
     obs_norm: bool = False,
+    policy_scale: str = "state",
     compute_dtype: torch.dtype | None = None,
 ) -> ActorCritic:
     """Returns ``ActorCritic(actor, critic, loss_critic)``. The critic writes
@@ -160,6 +161,12 @@ def make_models(
     shared :class:`~torchrl_adventurer.novelty.RunningObsNorm` (clipped to
     +-5, as SB3's ``VecNormalize``), whose statistics the trainer folds each
     batch into after its update (:func:`observation_norms` finds it).
+    ``policy_scale`` (robotics): ``"state"``, the MLP outputs the TanhNormal's
+    scale beside its location (``NormalParamExtractor``); ``"parameter"``, one
+    learned log-scale per action dimension that does not depend on the state
+    (``AddStateIndependentNormalScale``, starting at scale 1), as
+    stable-baselines3's and CleanRL's continuous-control PPO and TorchRL's
+    own PPO MuJoCo example hold it.
     ``compute_dtype`` is the conv trunk's (:class:`ImageTrunk`); the MLPs are
     always float32.
 
@@ -185,8 +192,14 @@ def make_models(
         )
         avo = ActorValueOperator(common, policy, value_head)
         return ActorCritic(avo.get_policy_operator(), avo.get_value_operator(), value_head)
+    if policy_scale not in ("state", "parameter"):
+        raise ValueError(f"policy_scale={policy_scale!r}: expected 'state' or 'parameter'")
     obs_dim = observation_spec["observation"].shape[-1]
     act_dim = action_spec.shape[-1]
+    if policy_scale == "state":
+        head = [_orthogonal(nn.Linear(hidden, 2 * act_dim), 0.01), NormalParamExtractor()]
+    else:
+        head = [_orthogonal(nn.Linear(hidden, act_dim), 0.01), AddStateIndependentNormalScale(act_dim)]
     norm = [RunningObsNorm((obs_dim,), eps=1e-8)] if obs_norm else []  # one instance: actor and critic share it
     actor_net = nn.Sequential(
         *norm,
@@ -194,8 +207,7 @@ def make_models(
         nn.Tanh(),
         nn.Linear(hidden, hidden),
         nn.Tanh(),
-        _orthogonal(nn.Linear(hidden, 2 * act_dim), 0.01),
-        NormalParamExtractor(),
+        *head,
     )
     actor = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),

@@ -123,6 +123,7 @@ class AdventurerTrainer:
             spec_env.action_spec,
             image_key=image_key,
             obs_norm=cfg.policy_obs_norm,
+            policy_scale=cfg.policy_scale,
             compute_dtype=compute_dtype,
         )
         self.actor, self.critic, loss_critic = (m.to(cfg.device) for m in models)
