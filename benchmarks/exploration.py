@@ -191,7 +191,7 @@ RUN_KEYS = frozenset(
 #: what configs written before commit 5d0cb98 (optional keys became ``None``) hold for ``None``
 LEGACY_NONE = {"max_episode_steps": 0, "intrinsic_norm_decay": 0.0}
 #: keys added with the behaviour of the runs before them as a value: a config without the key ran with it
-ADDED_AS = {"policy_obs_norm": False, "minigrid_obs": "pixels"}
+ADDED_AS = {"policy_obs_norm": False, "minigrid_obs": "pixels", "policy_scale": "state"}
 
 
 def final_metrics(env: str) -> tuple[str, ...]:

@@ -381,6 +381,8 @@ def test_aggregate_names_the_settings_the_arms_do_not_share(tmp_path):
     assert mod.aggregate(tmp_path, "multiroom")["ppo"]["settings"]["minigrid_obs"] == {
         "per_seed": ["symbolic", "pixels"]
     }
+    (ppo0 / "config.json").write_text(json.dumps({**configs[("ppo", 0)], "policy_scale": "state"}))
+    assert mod.aggregate(tmp_path, "multiroom")["ppo"]["settings"]["policy_scale"] == "state"
     (ppo0 / "config.json").write_text(json.dumps({**configs[("ppo", 0)], "vector_env": True}))
     assert again["code_version"] == {"per_seed": ["abc", "<unrecorded>"]}
     last = mod.markdown_table(res, "multiroom").splitlines()[-1]
