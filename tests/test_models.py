@@ -98,6 +98,13 @@ def test_policy_scale_parameter_is_one_learned_scale_per_action_dimension_whatev
     assert torch.allclose(actor.get_dist(td.clone()).scale, want)  # the state does not move it
     state = make_models(env.observation_spec, env.action_spec, image_key=None).actor.get_dist(td.clone()).scale
     assert not torch.allclose(state[0], state[-1])  # the default: the MLP's output, one scale per state
+    # the trunk draws its initial weights first, whatever the head: a fixed seed gives the policy it gave before
+    for policy_scale in ("state", "parameter"):
+        torch.manual_seed(0)
+        net = make_models(env.observation_spec, env.action_spec, image_key=None, policy_scale=policy_scale).actor
+        torch.manual_seed(0)
+        first = torch.nn.Linear(env.observation_spec["observation"].shape[-1], 256)
+        assert torch.equal(next(net.parameters()), first.weight), policy_scale
     with pytest.raises(ValueError, match="policy_scale='fixed': expected 'state' or 'parameter'"):
         make_models(env.observation_spec, env.action_spec, image_key=None, policy_scale="fixed")
 

@@ -196,19 +196,14 @@ def make_models(
         raise ValueError(f"policy_scale={policy_scale!r}: expected 'state' or 'parameter'")
     obs_dim = observation_spec["observation"].shape[-1]
     act_dim = action_spec.shape[-1]
+    norm = [RunningObsNorm((obs_dim,), eps=1e-8)] if obs_norm else []  # one instance: actor and critic share it
+    # the layers in the order they draw their initial weights: a fixed seed gives the same policy as before
+    trunk = [*norm, nn.Linear(obs_dim, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh()]
     if policy_scale == "state":
         head = [_orthogonal(nn.Linear(hidden, 2 * act_dim), 0.01), NormalParamExtractor()]
     else:
         head = [_orthogonal(nn.Linear(hidden, act_dim), 0.01), AddStateIndependentNormalScale(act_dim)]
-    norm = [RunningObsNorm((obs_dim,), eps=1e-8)] if obs_norm else []  # one instance: actor and critic share it
-    actor_net = nn.Sequential(
-        *norm,
-        nn.Linear(obs_dim, hidden),
-        nn.Tanh(),
-        nn.Linear(hidden, hidden),
-        nn.Tanh(),
-        *head,
-    )
+    actor_net = nn.Sequential(*trunk, *head)
     actor = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
