@@ -85,7 +85,16 @@ GROUPS = {
 }
 
 #: keys whose none means the task's setting (``TaskSpec.ppo``, from ``envs.factory.PPO_DEFAULTS``)
-TASK_KEYS = ("lr", "gamma_ext", "ppo_epochs", "num_minibatches", "clip_epsilon", "entropy_coef", "policy_obs_norm")
+TASK_KEYS = (
+    "lr",
+    "gamma_ext",
+    "ppo_epochs",
+    "num_minibatches",
+    "clip_epsilon",
+    "entropy_coef",
+    "policy_obs_norm",
+    "policy_scale",
+)
 
 #: keys renamed since earlier versions, for a clear error
 RENAMED = {"extra": "novelty_kwargs"}
@@ -290,10 +299,10 @@ class PPOConfig:
     policy_obs_norm: bool | None = None
     """vector observations (robotics): the policy and the critic normalise the observation
     per feature by running statistics, folded in after each update (SB3's ``VecNormalize``)"""
-    policy_scale: Literal["state", "parameter"] = "state"
+    policy_scale: Literal["state", "parameter"] | None = None
     """continuous actions (robotics): ``state``, the policy's MLP outputs the action's scale beside its
     location; ``parameter``, a learned scale per action dimension that does not depend on the state
-    (stable-baselines3's, CleanRL's and TorchRL's PPO MuJoCo example's)"""
+    (stable-baselines3's, CleanRL's and TorchRL's PPO MuJoCo example's); discrete actions ignore it"""
     # ---- logging, evaluation, checkpoints
     output_dir: str = "runs/adventurer"
     logger: Literal["csv", "tensorboard", "wandb"] = "csv"

@@ -40,6 +40,7 @@ _PPO_ATARI = {
     "clip_epsilon": 0.1,
     "entropy_coef": 0.01,
     "policy_obs_norm": False,
+    "policy_scale": "state",  # (discrete actions: unused)
 }
 #: The PPO settings each task family implies: what the config's ``none`` for
 #: these keys resolves to (``PPOConfig``), each family's with its source.
@@ -49,7 +50,10 @@ _PPO_ATARI = {
 #: lr 3e-4, gamma 0.99, normalised observations). On FetchReachDense these
 #: reached 0.85 training success at 20-30k steps, SB3's own PPO 0.56 and the
 #: Atari settings 0.01 (one seed each, ``benchmarks/reference_ppo.py``,
-#: docs/results.md).
+#: docs/results.md). The scale is a learned parameter, not the MLP's output:
+#: on FetchReachDense over 3 seeds the state-dependent scale fell back from
+#: 0.99 to 0.93 by 200k steps (entropy -14 to -17, an update's approximate KL
+#: 7-9), the state-independent one held 1.00, as SB3 did.
 PPO_DEFAULTS: dict[str, dict[str, object]] = {
     "atari": _PPO_ATARI,
     "minigrid": _PPO_ATARI,
@@ -61,6 +65,7 @@ PPO_DEFAULTS: dict[str, dict[str, object]] = {
         "clip_epsilon": 0.2,
         "entropy_coef": 0.0,
         "policy_obs_norm": True,
+        "policy_scale": "parameter",
     },
 }
 
