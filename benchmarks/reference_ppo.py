@@ -251,7 +251,7 @@ def _plot(report: dict, path: Path) -> None:
     ax.set_ylabel("training success (IQM, 95 % CI)")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(f"{report['env']}, {'dense' if 'Dense' in report['env'] else 'sparse'} reward", fontsize=9)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="center right")  # the curves sit at 0 or rise to 1 on the left
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
