@@ -339,18 +339,18 @@ def evaluate_from_start(
         sticky_prob=cfg.get("sticky_prob", 0.25),
         layout_seed=cfg.get("layout_seed", 1),
         max_episode_steps=cfg.get("max_episode_steps") or None,
-        minigrid_obs=cfg.get("minigrid_obs", "pixels"),
+        minigrid_obs=cfg.get("minigrid_obs", ADDED_AS["minigrid_obs"]),
     )
     env = make_env(cfg["env"], num_envs=num_envs, seed=seed + int(cfg.get("seed", 0)), vector=True, **kwargs)
     policy = None
     if cfg.get("policy", "ppo") != "random":
         task = task_spec(cfg["env"], minigrid_obs=kwargs["minigrid_obs"])
-        policy = make_models(  # as the run built it: its config records the resolved settings
+        policy = make_models(  # as the run built it: its config records the resolved settings (ADDED_AS: older runs)
             env.observation_spec,
             env.action_spec,
             image_key=task.obs_key if task.image else None,
-            obs_norm=bool(cfg.get("policy_obs_norm")),
-            policy_scale=cfg.get("policy_scale", "state"),
+            obs_norm=cfg.get("policy_obs_norm", ADDED_AS["policy_obs_norm"]),
+            policy_scale=cfg.get("policy_scale", ADDED_AS["policy_scale"]),
         ).actor
         saved = load_checkpoint(run / "checkpoint.pt") if saved is None else saved
         policy.load_state_dict(saved.get("parts", saved)["actor"])  # (top level: before the Checkpointer)

@@ -26,8 +26,8 @@ def cells(queue: Path) -> list[str]:
     return [line for line in lines if line and not line.startswith("#")]
 
 
-def problem(cell: str, methods: dict) -> str | None:
-    """What keeps a lane from running ``cell``, or ``None``."""
+def problem(cell: str, exploration) -> str | None:
+    """What keeps a lane from running ``cell`` (``exploration``: benchmarks/exploration.py), or ``None``."""
     fields = cell.split(":")
     if fields[0] == "reference":  # reference:IMPL:ENV_ID:SEED:FRAMES[:extra]
         if len(fields) not in (5, 6):
@@ -44,9 +44,9 @@ def problem(cell: str, methods: dict) -> str | None:
         if len(fields) not in (4, 5):
             return "a cell is env:method:seed:frames[:extra]"
         env, method, seed, frames, *extra = fields
-        if method not in methods:
+        if method not in exploration.METHODS:
             return f"unknown method {method!r}"
-        args = [f"env={env}", *methods[method], *(extra[0].split(",") if extra else [])]
+        args = [f"env={env}", *exploration.arm_args(method, "rnd"), *(extra[0].split(",") if extra else [])]
     if not (seed.isdigit() and frames.isdigit()):
         return f"seed {seed!r} and frames {frames!r} must be whole numbers"
     try:
@@ -57,21 +57,21 @@ def problem(cell: str, methods: dict) -> str | None:
 
 
 def test_the_check_finds_the_mistakes_a_queue_can_hold():
-    methods = load_script("benchmarks/exploration.py").METHODS
-    assert problem("multiroom:adventurer_episodic:0:1000000:num_envs=16,collector=async", methods) is None
-    assert problem("reference:sb3:FetchPushDense-v4:0:1000000", methods) is None
-    assert problem("reference:ours:FetchReach-v4:0:1000000:ppo_epochs=4", methods) is None
-    assert "unknown method" in problem("multiroom:adventurer_rest:0:1000000", methods)
-    assert "unknown config key" in problem("multiroom:ppo:0:1000000:num_env=16", methods)
-    assert "whole numbers" in problem("montezuma:ppo:0:262k", methods)
-    assert "not a registered gym id" in problem("reference:sb3:FetchPush-v9:0:1000000", methods)
-    assert "neither sb3 nor ours" in problem("reference:cleanrl:FetchPush-v4:0:1000000", methods)
-    assert problem("not_a_task:ppo:0:1000", methods) is not None
+    exploration = load_script("benchmarks/exploration.py")
+    assert problem("multiroom:adventurer_episodic:0:1000000:num_envs=16,collector=async", exploration) is None
+    assert problem("reference:sb3:FetchPushDense-v4:0:1000000", exploration) is None
+    assert problem("reference:ours:FetchReach-v4:0:1000000:ppo_epochs=4", exploration) is None
+    assert "unknown method" in problem("multiroom:adventurer_rest:0:1000000", exploration)
+    assert "unknown config key" in problem("multiroom:ppo:0:1000000:num_env=16", exploration)
+    assert "whole numbers" in problem("montezuma:ppo:0:262k", exploration)
+    assert "not a registered gym id" in problem("reference:sb3:FetchPush-v9:0:1000000", exploration)
+    assert "neither sb3 nor ours" in problem("reference:cleanrl:FetchPush-v4:0:1000000", exploration)
+    assert problem("not_a_task:ppo:0:1000", exploration) is not None
 
 
 @pytest.mark.parametrize("queue", QUEUES, ids=[q.name for q in QUEUES])
 def test_every_cell_of_a_committed_queue_is_one_a_lane_can_run(queue):
-    methods = load_script("benchmarks/exploration.py").METHODS
-    found = {cell: problem(cell, methods) for cell in cells(queue)}
+    exploration = load_script("benchmarks/exploration.py")
+    found = {cell: problem(cell, exploration) for cell in cells(queue)}
     assert found, f"{queue.name} has no cells"
     assert {c: p for c, p in found.items() if p} == {}
