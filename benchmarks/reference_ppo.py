@@ -21,8 +21,11 @@ run's CSV. ``compare`` bins both into ``--bin`` frame windows and reports the IQ
 [95 % bootstrap CI] per window, and the last window's per-seed values.
 
 ``sb3`` and ``ours`` skip a seed that is finished (under ``--out``, or under ``--export`` when given)
-and ``ours`` resumes an unfinished one from its checkpoint (an ``sb3`` run starts again: it keeps no
-checkpoint); ``--export DIR`` copies each finished run's curves (not its checkpoint) to
+and resume an unfinished one from its checkpoint. An ``sb3`` run keeps one every
+``SB3_CHECKPOINT_EVERY`` updates (its policy and optimiser, ``VecNormalize``'s statistics and the
+episodes logged up to it); a resumed run starts new episodes in every env from a new env seed, so it
+is another draw from the reference, not the uninterrupted run's continuation, and its ``run.json``
+lists the steps it resumed at. ``--export DIR`` copies each finished run's curves (not its checkpoint) to
 ``DIR/ENV/{sb3,ours}/seedN``, where ``compare --root DIR/ENV`` reads them. The grid lanes run these as
 cells ``reference:{sb3,ours}:ENV_ID:SEED:FRAMES`` (``scripts/run_grid.sh``).
 """
@@ -40,6 +43,36 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = ("observation", "desired_goal", "achieved_goal")
 SB3_SETTINGS = {"n_envs": 8, "n_steps": 256, "normalize": "VecNormalize(norm_obs=True, norm_reward=True)"}
+#: an SB3 run's checkpoint interval, in updates (51,200 steps of 2,048): what a killed run loses at most
+SB3_CHECKPOINT_EVERY = 25
+
+
+def keep_episodes_upto(path: Path, rows: int) -> None:
+    """Cut an SB3 run's ``episodes.csv`` back to its first ``rows`` rows, the episodes its checkpoint
+    had logged (those logged after it are played again from the checkpoint)."""
+    if not path.is_file():
+        if rows:
+            raise SystemExit(f"{path} is missing but its checkpoint logged {rows} episodes: delete the run's folder")
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    if len(lines) < rows:
+        raise SystemExit(f"{path} has {len(lines)} episodes but its checkpoint logged {rows}: delete the run's folder")
+    path.write_text("".join(lines[:rows]))
+
+
+def sb3_checkpoint(dest: Path, env_id: str, seed: int) -> dict | None:
+    """The state of an unfinished SB3 run under ``dest`` (``checkpoint.json``), or None when it has none;
+    a checkpoint of another task or seed is refused."""
+    state = dest / "checkpoint.json"
+    if not state.is_file():
+        return None
+    saved = json.loads(state.read_text())
+    if (saved["env"], saved["seed"]) != (env_id, seed):
+        raise SystemExit(
+            f"{state} is of {saved['env']} seed {saved['seed']}, not {env_id} seed {seed}: "
+            f"delete {dest} or choose another --out"
+        )
+    return saved
 
 
 def run_sb3(env_id: str, frames: int, seed: int, out: Path) -> Path:
@@ -65,31 +98,84 @@ def run_sb3(env_id: str, frames: int, seed: int, out: Path) -> Path:
             return np.concatenate([np.asarray(obs[k], np.float32).ravel() for k in KEYS])
 
     class Successes(BaseCallback):
-        def __init__(self, path: Path):
+        """Logs each finished episode's ``is_success`` with the step count, and keeps the checkpoint."""
+
+        def __init__(self, path: Path, rows: int, resumed_at: list[int]):
             super().__init__()
-            self.file = path.open("w", newline="")
+            self.file = path.open("a", newline="")
             self.writer = csv.writer(self.file)
+            self.rows, self.resumed_at, self.saved_at = rows, resumed_at, None
 
         def _on_step(self) -> bool:
             for done, info in zip(self.locals["dones"], self.locals["infos"]):
                 if done:
                     self.writer.writerow([self.num_timesteps, float(info.get("is_success", 0.0))])
+                    self.rows += 1
             return True
+
+        def _on_rollout_start(self) -> None:  # after an update: the policy and statistics of a clean resume point
+            if self.saved_at is None:
+                self.saved_at = self.num_timesteps
+            elif self.num_timesteps - self.saved_at >= SB3_CHECKPOINT_EVERY * model.n_steps * venv.num_envs:
+                self.save()
+
+        def save(self) -> None:
+            self.file.flush()
+            os.fsync(self.file.fileno())
+            params, stats = dest / "checkpoint.pt.tmp", dest / "vecnormalize.npz.tmp"
+            torch.save({"num_timesteps": self.num_timesteps, "parameters": model.get_parameters()}, params)
+            with stats.open("wb") as f:
+                np.savez(
+                    f,
+                    num_timesteps=self.num_timesteps,
+                    **{
+                        f"{name}_{k}": getattr(getattr(venv, name), k) for name in RMS for k in ("mean", "var", "count")
+                    },
+                )
+            state = {"env": env_id, "seed": seed, "num_timesteps": self.num_timesteps, "episodes": self.rows}
+            (dest / "checkpoint.json.tmp").write_text(json.dumps({**state, "resumed_at": self.resumed_at}))
+            for tmp in (params, stats, dest / "checkpoint.json.tmp"):  # checkpoint.json last: it names the others
+                tmp.replace(tmp.with_suffix(""))
+            self.saved_at = self.num_timesteps
 
         def _on_training_end(self) -> None:
             self.file.close()
 
+    RMS = ("obs_rms", "ret_rms")
     torch.set_num_threads(1)
     dest = out / "sb3" / f"seed{seed}"
     dest.mkdir(parents=True, exist_ok=True)
     (dest / "run.json").unlink(missing_ok=True)  # a run.json marks a finished run
-    venv = VecNormalize(
-        make_vec_env(lambda: Flat(gym.make(env_id)), n_envs=SB3_SETTINGS["n_envs"], seed=seed),
+    saved = sb3_checkpoint(dest, env_id, seed)
+    done = 0 if saved is None else saved["num_timesteps"]
+    venv = VecNormalize(  # a resumed run's envs start new episodes from a seed of their own
+        make_vec_env(lambda: Flat(gym.make(env_id)), n_envs=SB3_SETTINGS["n_envs"], seed=seed + done),
         norm_obs=True,
         norm_reward=True,
     )
-    model = PPO("MlpPolicy", venv, n_steps=SB3_SETTINGS["n_steps"], seed=seed, device="cpu", verbose=0)
-    model.learn(total_timesteps=frames, callback=Successes(dest / "episodes.csv"))
+    model = PPO("MlpPolicy", venv, n_steps=SB3_SETTINGS["n_steps"], seed=seed + done, device="cpu", verbose=0)
+    if saved is None:
+        (dest / "episodes.csv").unlink(missing_ok=True)
+        resumed_at = []
+    else:
+        params = torch.load(dest / "checkpoint.pt", weights_only=True)
+        with np.load(dest / "vecnormalize.npz", allow_pickle=False) as stats:
+            if params["num_timesteps"] != done or int(stats["num_timesteps"]) != done:
+                raise SystemExit(f"{dest}: the checkpoint's files are of different steps: delete the folder")
+            for name in RMS:
+                for k in ("mean", "var", "count"):
+                    setattr(
+                        getattr(venv, name),
+                        k,
+                        stats[f"{name}_{k}"].copy() if k != "count" else float(stats[f"{name}_{k}"]),
+                    )
+        model.set_parameters(params["parameters"], exact_match=True, device="cpu")
+        model.num_timesteps = done
+        keep_episodes_upto(dest / "episodes.csv", saved["episodes"])
+        resumed_at = [*saved["resumed_at"], done]
+        print(f"sb3 {env_id} seed {seed}: resumed at {done:,} steps", flush=True)
+    log = Successes(dest / "episodes.csv", 0 if saved is None else saved["episodes"], resumed_at)
+    model.learn(total_timesteps=frames - done, callback=log, reset_num_timesteps=saved is None)
     info = {
         "env": env_id,
         "frames": frames,
@@ -102,8 +188,11 @@ def run_sb3(env_id: str, frames: int, seed: int, out: Path) -> Path:
             "learning_rate": float(model.learning_rate),
             "clip_range": float(model.clip_range(1.0)),
         },
+        "resumed_at": resumed_at,
     }
     (dest / "run.json").write_text(json.dumps(info, indent=2))
+    for name in ("checkpoint.json", "checkpoint.pt", "vecnormalize.npz"):  # finished: run.json marks it
+        (dest / name).unlink(missing_ok=True)
     return dest
 
 

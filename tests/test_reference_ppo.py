@@ -84,7 +84,7 @@ def test_a_finished_seed_is_exported_once_and_then_skipped(ref, tmp_path, monkey
     assert (export / "FetchReach-v4" / "sb3" / "seed0" / "episodes.csv").read_text() == "50,0\n100,1\n"
     assert ref.frames_done(export / "FetchReach-v4" / "ours" / "seed0", "ours") == 128
     assert not (export / "FetchReach-v4" / "ours" / "seed0" / "checkpoint.pt").exists()
-    # an unfinished seed runs: SB3 from the start (no run.json yet), ours from its checkpoint
+    # an unfinished seed runs again (no run.json yet; run_sb3 resumes from its own checkpoint), ours from its checkpoint
     (sb3 / "run.json").unlink()
     with pytest.raises(AssertionError, match="ran again"):
         ref.run_cell("sb3", "FetchReach-v4", 100, 0, out, None, [])
@@ -102,3 +102,21 @@ def test_our_unfinished_seed_resumes_from_its_checkpoint(ref, tmp_path, monkeypa
     ref.run_ours("FetchReach-v4", 1000, 0, tmp_path, ["num_envs=2"])
     assert not any(a.startswith("resume=") for a in commands[0])
     assert commands[1][-1] == f"resume={tmp_path / 'ours' / 'seed0' / 'checkpoint.pt'}" and "num_envs=2" in commands[1]
+
+
+def test_an_sb3_resume_keeps_the_episodes_its_checkpoint_logged_and_refuses_another_run(ref, tmp_path):
+    log = tmp_path / "episodes.csv"
+    log.write_text("50,0.0\n100,1.0\n150,0.0\n")  # the last row was logged after the checkpoint
+    ref.keep_episodes_upto(log, 2)
+    assert log.read_text() == "50,0.0\n100,1.0\n"
+    with pytest.raises(SystemExit, match="has 2 episodes but its checkpoint logged 3"):
+        ref.keep_episodes_upto(log, 3)
+    ref.keep_episodes_upto(tmp_path / "none.csv", 0)  # a checkpoint before the first episode ended
+    with pytest.raises(SystemExit, match="missing but its checkpoint logged 1"):
+        ref.keep_episodes_upto(tmp_path / "none.csv", 1)
+    assert ref.sb3_checkpoint(tmp_path, "FetchReach-v4", 0) is None
+    state = {"env": "FetchReach-v4", "seed": 0, "num_timesteps": 51200, "episodes": 2, "resumed_at": []}
+    (tmp_path / "checkpoint.json").write_text(json.dumps(state))
+    assert ref.sb3_checkpoint(tmp_path, "FetchReach-v4", 0)["num_timesteps"] == 51200
+    with pytest.raises(SystemExit, match="is of FetchReach-v4 seed 0, not FetchPush-v4 seed 0: delete"):
+        ref.sb3_checkpoint(tmp_path, "FetchPush-v4", 0)
