@@ -358,6 +358,7 @@ OURS_SETTINGS = (
     "clip_epsilon",
     "entropy_coef",
     "policy_obs_norm",
+    "policy_scale",
 )
 
 
