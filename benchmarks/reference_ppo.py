@@ -100,11 +100,11 @@ def run_sb3(env_id: str, frames: int, seed: int, out: Path) -> Path:
     class Successes(BaseCallback):
         """Logs each finished episode's ``is_success`` with the step count, and keeps the checkpoint."""
 
-        def __init__(self, path: Path, rows: int, resumed_at: list[int]):
+        def __init__(self, path: Path, rows: int, resumed_at: list[int], saved_at: int):
             super().__init__()
             self.file = path.open("a", newline="")
             self.writer = csv.writer(self.file)
-            self.rows, self.resumed_at, self.saved_at = rows, resumed_at, None
+            self.rows, self.resumed_at, self.saved_at = rows, resumed_at, saved_at
 
         def _on_step(self) -> bool:
             for done, info in zip(self.locals["dones"], self.locals["infos"]):
@@ -114,9 +114,7 @@ def run_sb3(env_id: str, frames: int, seed: int, out: Path) -> Path:
             return True
 
         def _on_rollout_start(self) -> None:  # after an update: the policy and statistics of a clean resume point
-            if self.saved_at is None:
-                self.saved_at = self.num_timesteps
-            elif self.num_timesteps - self.saved_at >= SB3_CHECKPOINT_EVERY * model.n_steps * venv.num_envs:
+            if self.num_timesteps - self.saved_at >= SB3_CHECKPOINT_EVERY * model.n_steps * venv.num_envs:
                 self.save()
 
         def save(self) -> None:
@@ -174,7 +172,7 @@ def run_sb3(env_id: str, frames: int, seed: int, out: Path) -> Path:
         keep_episodes_upto(dest / "episodes.csv", saved["episodes"])
         resumed_at = [*saved["resumed_at"], done]
         print(f"sb3 {env_id} seed {seed}: resumed at {done:,} steps", flush=True)
-    log = Successes(dest / "episodes.csv", 0 if saved is None else saved["episodes"], resumed_at)
+    log = Successes(dest / "episodes.csv", 0 if saved is None else saved["episodes"], resumed_at, saved_at=done)
     model.learn(total_timesteps=frames - done, callback=log, reset_num_timesteps=saved is None)
     info = {
         "env": env_id,
