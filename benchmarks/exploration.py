@@ -44,6 +44,13 @@ is:
 
     python benchmarks/exploration.py evaluate --env multiroom --root runs/grid --frames 1000000
 
+``windows`` gives one metric of each run as the mean of its logged batches in each ``--window``-frame
+window, the figures the results pages quote window by window (what share of episodes moved the
+object in each 20k steps, say):
+
+    python benchmarks/exploration.py windows --env fetch_pick_and_place --root results/exploration/runs \
+--methods ppo adventurer --seeds 0 --metric train/object_moved_rate --window 20000
+
 ``memory`` reads a resettable Montezuma run's checkpoint and says where its premise's memory stood: the rooms of
 the states kept for the next epoch, and how many hold a key:
 
@@ -470,6 +477,28 @@ def _frames_done(run: Path) -> int:
     return int(rows[-1, 0]) if len(rows) else 0
 
 
+def metric_windows(root: Path, env: str, methods: list[str], seeds: list[int], metric: str, window: int) -> dict:
+    """``metric`` of each run of ``methods`` x ``seeds`` under ``root / env`` as the mean of its logged
+    batches in each ``window``-frame window (:func:`torchrl_adventurer.plotting.window_means`, keyed by
+    ``method/seedN``); a run that never logged the metric is named, not skipped."""
+    from torchrl_adventurer.plotting import read_scalar, window_means
+
+    runs = {f"{m}/seed{s}": run_dir(root, env, m, s) for m in methods for s in seeds}
+    missing = [name for name, run in runs.items() if not run.is_dir()]
+    if missing:
+        raise SystemExit(
+            f"no run folder for {', '.join(missing)} under {root / env}: finished runs are exported under "
+            "results/exploration/runs, so pass that as --root (or the lanes' root for running ones)"
+        )
+    out = {}
+    for name, run in runs.items():
+        rows = read_scalar(run, metric)
+        if not len(rows):
+            raise SystemExit(f"{name} ({run}) never logged {metric!r}; its metrics are the CSVs under {run / 'csv'}")
+        out[name] = window_means(rows.tolist(), window, int(rows[-1, 0]))
+    return {"env": env, "metric": metric, "window": window, "runs": out}
+
+
 def _runs_at(root: Path, env: str, method: str, at: int | None) -> tuple[dict[Path, int], list[str]]:
     """The method's runs that reached ``at`` frames (all of them without ``at``),
     each with its frame count, and the names of those that did not."""
@@ -595,7 +624,7 @@ def aggregate(
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("command", choices=["run", "aggregate", "evaluate", "memory"])
+    p.add_argument("command", choices=["run", "aggregate", "evaluate", "memory", "windows"])
     p.add_argument("--env", default="montezuma")
     p.add_argument(
         "--methods",
@@ -635,6 +664,8 @@ def main(argv: list[str] | None = None) -> dict:
         default=None,
         help="aggregate: also the frames each run needs to pass this training success (e.g. 0.4 on Fetch)",
     )
+    p.add_argument("--metric", default=None, help="windows: the logged metric, e.g. train/object_moved_rate")
+    p.add_argument("--window", type=int, default=20_000, help="windows: frames a window")
     p.add_argument("--episodes-per-env", type=int, default=8, help="evaluate: episodes in each env")
     p.add_argument("--eval-envs", type=int, default=16, help="evaluate: envs")
     p.add_argument("extra", nargs="*", help="more recipe key=value overrides")
@@ -658,6 +689,21 @@ def main(argv: list[str] | None = None) -> dict:
         }
         print(json.dumps(status))
         return status
+    if args.command == "windows":
+        if not args.metric:
+            p.error("windows needs --metric, e.g. --metric train/object_moved_rate")
+        if args.window <= 0:
+            p.error(f"--window must be a positive number of frames, got {args.window}")
+        res = metric_windows(root, args.tag or args.env, args.methods, args.seeds, args.metric, args.window)
+        for name, means in res["runs"].items():
+            cells = "  ".join(
+                f"{i * args.window // 1000}k {'-' if v is None else f'{v:.3f}'}" for i, v in enumerate(means)
+            )
+            print(f"{name}: {cells}")
+        if args.out:
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.out).write_text(json.dumps(res, indent=2))
+        return res
     if args.command == "memory":  # where each resettable run's memory stood at its last checkpoint
         runs = {f"{m}/seed{s}": run_dir(root, args.tag or args.env, m, s) for m in args.methods for s in args.seeds}
         where = {name: memory_rooms(run) for name, run in runs.items() if (run / "checkpoint.pt").is_file()}

@@ -298,16 +298,6 @@ def _batches_ours(run: Path) -> list[tuple[int, float]]:
         return [(int(float(a)), float(b)) for a, b in csv.reader(f)]
 
 
-def _binned(points: list[tuple[int, float]], width: int, frames: int) -> list[float | None]:
-    """Mean value of the points of each ``width``-frame window up to ``frames``; the last window takes
-    a remainder of under half a window (a 1,000,448-frame run has 50 windows of 20k, not a 51st of
-    448 frames that one batch or a few episodes would fill)."""
-    bins: list[list[float]] = [[] for _ in range(max(1, round(frames / width)))]
-    for step, value in points:
-        bins[min(max(step - 1, 0) // width, len(bins) - 1)].append(value)
-    return [sum(b) / len(b) if b else None for b in bins]
-
-
 def _plot(report: dict, path: Path) -> None:
     import matplotlib
 
@@ -377,6 +367,8 @@ def compare(
     import torch
     from torchrl.collectors import bootstrap_estimate
 
+    from torchrl_adventurer.plotting import window_means
+
     def iqm_ci(values) -> list[float]:
         est = bootstrap_estimate(
             torch.tensor(values, dtype=torch.float64), statistic="iqm", generator=torch.Generator().manual_seed(0)
@@ -396,7 +388,7 @@ def compare(
             saved = json.loads((runs[0] / "config.json").read_text())
             settings[arm] = {k: saved[k] for k in OURS_SETTINGS if k in saved}
     frames = max(p[-1][0] for runs in points.values() for p in runs.values())  # both arms on one grid of windows
-    curves = {arm: {name: _binned(p, width, frames) for name, p in runs.items()} for arm, runs in points.items()}
+    curves = {arm: {name: window_means(p, width, frames) for name, p in runs.items()} for arm, runs in points.items()}
     report = {"env": env_id, "frames": frames, "bin": width, "arms": {}}
     if floor is not None:
         report["random_floor"] = json.loads(floor.read_text())

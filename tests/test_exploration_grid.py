@@ -305,6 +305,39 @@ def test_aggregate_records_when_each_seed_first_passed_half_success(tmp_path):
     assert table[2].endswith("| 3k, 4k | 4k [3k, 4k], never in 1 of 2 |")
 
 
+def test_windows_gives_each_runs_metric_window_by_window(tmp_path, capsys):
+    """``windows``: a run's logged batches averaged in each window of frames, per method and seed,
+    printed and written as JSON; a metric never logged or a run not there is named, not skipped."""
+    mod = _exploration()
+    logged = {0: [(1024, 0.0), (2048, 0.5), (3072, 1.0), (4096, 1.0), (4200, 0.0)], 1: [(2048, 0.2), (4096, 0.4)]}
+    for seed, rows in logged.items():
+        f = mod.run_dir(tmp_path, "fetch_pick_and_place", "ppo", seed) / "csv" / "scalars" / "train" / "moved.csv"
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_text("".join(f"{a},{b}\n" for a, b in rows))
+    out = tmp_path / "w.json"
+    argv = [
+        "windows",
+        "--env",
+        "fetch_pick_and_place",
+        "--root",
+        str(tmp_path),
+        "--methods",
+        "ppo",
+        "--seeds",
+        "0",
+        "1",
+    ]
+    res = mod.main([*argv, "--metric", "train/moved", "--window", "2048", "--out", str(out)])
+    # seed 0: (0, 2048] holds 0.0 and 0.5; (2048, 4096] 1.0 and 1.0; the 104 frames past 4096 join the last window
+    assert res["runs"] == {"ppo/seed0": [0.25, 2 / 3], "ppo/seed1": [0.2, 0.4]}
+    assert json.loads(out.read_text()) == res and res["metric"] == "train/moved" and res["window"] == 2048
+    assert "ppo/seed0: 0k 0.250  2k 0.667" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="never logged 'train/other'"):
+        mod.main([*argv, "--metric", "train/other"])
+    with pytest.raises(SystemExit, match="no run folder for ppo/seed2"):
+        mod.main([*argv[:-2], "2", "--metric", "train/moved"])
+
+
 def test_aggregate_names_the_settings_the_arms_do_not_share(tmp_path):
     """An arm run at another batch size (8 envs x 128 beside 16 x 128: twice the updates
     per frame) is reported, in the aggregate and under the table; the keys that make an arm

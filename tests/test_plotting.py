@@ -9,7 +9,7 @@ import torch
 from conftest import load_script
 
 from torchrl_adventurer.checkpoint import save_checkpoint
-from torchrl_adventurer.plotting import _label, plot_runs, read_scalar
+from torchrl_adventurer.plotting import _label, plot_runs, read_scalar, window_means
 
 
 def _csv(run: Path, metric: str, frames, values) -> None:
@@ -66,6 +66,17 @@ def _panels(fig) -> dict:
             assert legend is None
         out[ax.get_title()] = lines
     return out
+
+
+def test_points_fall_in_the_window_their_step_ends_in():
+    points = [(1, 0.0), (10, 1.0), (11, 1.0), (20, 0.0), (25, 1.0)]
+    assert window_means(points, 10, 30) == [0.5, 0.5, 1.0]
+    assert window_means([(5, 1.0)], 10, 30) == [1.0, None, None]  # an empty window is None, not 0
+    # a remainder of under half a window joins the last window instead of making one of its own
+    assert window_means([(5, 1.0), (20, 0.0), (21, 1.0)], 10, 21) == [1.0, 0.5]
+    assert window_means([(5, 1.0), (20, 0.0), (26, 1.0)], 10, 26) == [1.0, 0.0, 1.0]
+    with pytest.raises(ValueError, match="positive window"):
+        window_means(points, 0, 30)
 
 
 def test_read_scalar_stops_at_max_frames(tmp_path):

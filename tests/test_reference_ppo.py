@@ -11,15 +11,6 @@ def ref():
     return load_script("benchmarks/reference_ppo.py")
 
 
-def test_episodes_fall_in_the_window_their_step_ends_in(ref):
-    points = [(1, 0.0), (10, 1.0), (11, 1.0), (20, 0.0), (25, 1.0)]
-    assert ref._binned(points, 10, 30) == [0.5, 0.5, 1.0]
-    assert ref._binned([(5, 1.0)], 10, 30) == [1.0, None, None]  # an empty window is None, not 0
-    # a remainder of under half a window joins the last window instead of making one of its own
-    assert ref._binned([(5, 1.0), (20, 0.0), (21, 1.0)], 10, 21) == [1.0, 0.5]
-    assert ref._binned([(5, 1.0), (20, 0.0), (26, 1.0)], 10, 26) == [1.0, 0.0, 1.0]
-
-
 def test_compare_reads_both_kinds_of_run_and_reports_per_window_iqm(ref, tmp_path):
     for seed, wins in ((0, [0, 1]), (1, [1, 1])):
         sb3 = tmp_path / "sb3" / f"seed{seed}"

@@ -18,6 +18,7 @@ __all__ = [
     "read_scalar",
     "redraw_run_pictures",
     "spike_free_ylim",
+    "window_means",
 ]
 
 
@@ -30,6 +31,24 @@ def read_scalar(run_dir: str | Path, metric: str, max_frames: int | None = None)
     rows = [line.split(",") for line in path.read_text().splitlines() if line.strip()]
     out = np.array([[float(a), float(b)] for a, b in rows]).reshape(-1, 2)
     return out if max_frames is None else out[out[:, 0] <= max_frames]
+
+
+def window_means(points, width: int, frames: int) -> list[float | None]:
+    """Mean value of the ``(step, value)`` points of each ``width``-frame window up to ``frames``
+    (a point falls in the window its step ends in: window ``i`` holds the steps in
+    ``(i * width, (i + 1) * width]``); an empty window is ``None``. The last window takes a remainder
+    of under half a window (a 1,000,448-frame run has 50 windows of 20k, not a 51st of 448 frames
+    that one batch or a few episodes would fill).
+
+    >>> window_means([(1, 0.0), (10, 1.0), (11, 1.0), (20, 0.0), (25, 1.0)], 10, 30)
+    [0.5, 0.5, 1.0]
+    """
+    if width <= 0 or frames <= 0:
+        raise ValueError(f"window_means needs a positive window and frame count, got width={width}, frames={frames}")
+    bins: list[list[float]] = [[] for _ in range(max(1, round(frames / width)))]
+    for step, value in points:
+        bins[min(max(int(step) - 1, 0) // width, len(bins) - 1)].append(float(value))
+    return [sum(b) / len(b) if b else None for b in bins]
 
 
 def _task_ppo(c: dict) -> dict:
