@@ -102,22 +102,16 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
     if args.layouts <= 0:
         p.error(f"--layouts must be positive, got {args.layouts}")
-    from torchrl_adventurer.plotting import load_run
+    from torchrl_adventurer.plotting import finished_estimators
 
     res: dict = {"layouts": args.layouts, "layout_seeds": [LAYOUT_SEED, LAYOUT_SEED + args.layouts - 1], "methods": {}}
     layouts = [layout_views(LAYOUT_SEED + i) for i in range(args.layouts)]  # rendered once, scored by every run
     for method in args.methods:
-        runs = sorted(r for r in (Path(args.root) / args.tag / method).glob("seed*") if (r / "checkpoint.pt").is_file())
-        if not runs:
-            p.error(f"no run with a checkpoint under {Path(args.root) / args.tag / method}")
-        per_seed, short = {}, []
-        for r in runs:
-            _, ckpt, estimator = load_run(r)
-            frames = int(ckpt["counters"]["frames"])
-            if frames < args.frames:
-                short.append(r.name)
-                continue
-            per_seed[r.name] = {"frames": frames, **measure(estimator.eval(), layouts)}
+        try:
+            done, short = finished_estimators(Path(args.root) / args.tag / method, args.frames)
+        except (FileNotFoundError, ValueError) as e:
+            p.error(str(e))
+        per_seed = {name: {"frames": n, **measure(estimator, layouts)} for name, (n, estimator) in done.items()}
         if short:
             print(f"{method}: left out {', '.join(short)} (fewer than {args.frames:,} frames)")
         if not per_seed:

@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
     if args.episodes <= 0:
         p.error(f"--episodes must be positive, got {args.episodes}")
-    from torchrl_adventurer.plotting import load_run
+    from torchrl_adventurer.plotting import finished_estimators
 
     probe = probe_states(args.env, args.episodes)
     if not probe["moved"].any() or probe["moved"].all():
@@ -130,23 +130,14 @@ def main(argv: list[str] | None = None) -> dict:
     }
     print(f"{args.env}: {res['states']} states of random play, {res['moved_states']} of them moved")
     for method in args.methods:
-        folder = Path(args.root) / args.env / method
-        runs = sorted(r for r in folder.glob("seed*") if (r / "checkpoint.pt").is_file())
-        if not runs:
-            p.error(f"no run with a checkpoint under {folder}")
-        per_seed, short = {}, []
-        for r in runs:
-            cfg, ckpt, estimator = load_run(r)
-            if estimator is None:
-                p.error(f"{r} ran without an estimator (novelty={cfg.novelty}): nothing to score with")
-            frames = int(ckpt["counters"]["frames"])
-            if frames < args.frames:
-                short.append(r.name)
-                continue
-            per_seed[r.name] = {
-                "frames": frames,
-                **measure(score_states(estimator.eval(), probe["observation"]), probe),
-            }
+        try:
+            done, short = finished_estimators(Path(args.root) / args.env / method, args.frames)
+        except (FileNotFoundError, ValueError) as e:
+            p.error(str(e))
+        per_seed = {
+            name: {"frames": n, **measure(score_states(estimator, probe["observation"]), probe)}
+            for name, (n, estimator) in done.items()
+        }
         if short:
             print(f"{method}: left out {', '.join(short)} (fewer than {args.frames:,} frames)")
         if not per_seed:

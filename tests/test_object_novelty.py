@@ -86,3 +86,11 @@ def test_a_fetch_runs_estimator_is_read_from_its_checkpoint(tmp_path, capsys):
     assert "left out seed0 (fewer than 128 frames)" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         mod.main(["--root", str(tmp_path), "--methods", "ppo", "--episodes", "2"])  # no such run
+    # a run of an older version recorded the then-default adaptive-share rule beside a fixed share: still read
+    from torchrl_adventurer.plotting import finished_estimators
+
+    config = json.loads((run / "config.json").read_text())
+    assert config["memory_probability"] != "auto"
+    (run / "config.json").write_text(json.dumps({**config, "memory_share_rule": "new_states"}))
+    done, short = finished_estimators(run.parent, 64)
+    assert list(done) == ["seed0"] and done["seed0"][0] == 64 and short == []

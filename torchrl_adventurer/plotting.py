@@ -12,6 +12,7 @@ import numpy as np
 
 __all__ = [
     "exploration_curves",
+    "finished_estimators",
     "plot_config_pictures",
     "plot_run_pictures",
     "plot_runs",
@@ -317,7 +318,12 @@ def load_run(run_dir: str | Path):
 
     run_dir = Path(run_dir)
     saved = json.loads((run_dir / "config.json").read_text())
-    cfg = PPOConfig(**{f.name: saved[f.name] for f in dataclasses.fields(PPOConfig) if f.name in saved})
+    values = {f.name: saved[f.name] for f in dataclasses.fields(PPOConfig) if f.name in saved}
+    if values.get("memory_probability") != "auto":
+        # a fixed share never reads the rule; runs from before e9cab01 recorded the then-default new_states
+        # beside one, which the config now refuses as a rule without its adaptive share
+        values.pop("memory_share_rule", None)
+    cfg = PPOConfig(**values)
     ckpt = load_checkpoint(run_dir / "checkpoint.pt")
     estimator = None
     if cfg.novelty != "none":
@@ -327,6 +333,29 @@ def load_run(run_dir: str | Path):
         novelty.estimator.load_state_dict(ckpt["parts"]["estimator"])
         estimator = novelty.estimator
     return cfg, ckpt, estimator
+
+
+def finished_estimators(folder: str | Path, frames: int) -> tuple[dict, list[str]]:
+    """The final estimators of the ``seed*`` runs under ``folder`` (one method's runs), as
+    :func:`load_run` builds them: ``{seed folder's name: (frames, estimator in eval mode)}`` of the
+    runs whose checkpoint holds at least ``frames`` frames, and the names of the runs short of it.
+    Raises ``FileNotFoundError`` where no run has a checkpoint and ``ValueError`` for a run without
+    an estimator."""
+    folder = Path(folder)
+    runs = sorted(r for r in folder.glob("seed*") if (r / "checkpoint.pt").is_file())
+    if not runs:
+        raise FileNotFoundError(f"no run with a checkpoint under {folder}")
+    done, short = {}, []
+    for r in runs:
+        cfg, ckpt, estimator = load_run(r)
+        if estimator is None:
+            raise ValueError(f"{r} ran without an estimator (novelty={cfg.novelty}): nothing to score with")
+        n = int(ckpt["counters"]["frames"])
+        if n < frames:
+            short.append(r.name)
+        else:
+            done[r.name] = (n, estimator.eval())
+    return done, short
 
 
 def redraw_run_pictures(run_dir: str | Path) -> list[Path]:
