@@ -51,6 +51,11 @@ object in each 20k steps, say):
     python benchmarks/exploration.py windows --env fetch_pick_and_place --root results/exploration/runs \
 --methods ppo adventurer --seeds 0 --metric train/object_moved_rate --window 20000
 
+``export`` copies the finished runs under ``--root`` to ``--export`` again (what :func:`export_run`
+keeps grew since they were exported, say):
+
+    python benchmarks/exploration.py export --env fetch_pick_and_place --root runs/grid_robotics --frames 1000000
+
 ``memory`` reads a resettable Montezuma run's checkpoint and says where its premise's memory stood: the rooms of
 the states kept for the next epoch, and how many hold a key:
 
@@ -224,7 +229,8 @@ def exported_metrics(env: str) -> tuple[str, ...]:
     from torchrl_adventurer.metrics import DIAGNOSTICS
 
     # the resettable arms' share of episodes and of steps from the memory: what an adaptive share reacted to; the
-    # episodes ended per batch: their mean length (steps over episodes), which tells a policy that ends its episodes
+    # episodes ended per batch: their mean length (steps over episodes), which tells a policy that ends its episodes;
+    # Fetch's gripper cells: where the arm went, whether or not it met the object
     return (
         *final_metrics(env),
         *DIAGNOSTICS,
@@ -232,6 +238,7 @@ def exported_metrics(env: str) -> tuple[str, ...]:
         "train/episodes",
         "train/episodes_from_memory",
         "train/frames_from_memory",
+        "train/gripper_cells",
     )
 
 
@@ -624,7 +631,7 @@ def aggregate(
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("command", choices=["run", "aggregate", "evaluate", "memory", "windows"])
+    p.add_argument("command", choices=["run", "aggregate", "evaluate", "memory", "windows", "export"])
     p.add_argument("--env", default="montezuma")
     p.add_argument(
         "--methods",
@@ -689,6 +696,18 @@ def main(argv: list[str] | None = None) -> dict:
         }
         print(json.dumps(status))
         return status
+    if args.command == "export":  # finished runs only: a running one is exported by its lane when it ends
+        if not args.export:
+            p.error("export needs --export, the folder the finished runs are copied to")
+        folder = args.tag or args.env
+        copied = {
+            f"{m}/{r.name}": str(export_run(r, Path(args.export) / folder / m / r.name, args.env))
+            for m in args.methods
+            for r in sorted((root / folder / m).glob("seed*"))
+            if _frames_done(r) >= args.frames
+        }
+        print(json.dumps(copied, indent=2))
+        return copied
     if args.command == "windows":
         if not args.metric:
             p.error("windows needs --metric, e.g. --metric train/object_moved_rate")

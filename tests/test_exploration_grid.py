@@ -338,6 +338,27 @@ def test_windows_gives_each_runs_metric_window_by_window(tmp_path, capsys):
         mod.main([*argv[:-2], "2", "--metric", "train/moved"])
 
 
+def test_export_copies_the_finished_runs_again_with_what_export_keeps(tmp_path):
+    """``export``: the finished runs' config and kept CSVs (Fetch's gripper cells among them), not a
+    run short of ``--frames`` nor a metric outside :func:`exported_metrics`."""
+    mod = _exploration()
+    root, dest = tmp_path / "lanes", tmp_path / "export"
+    for seed, last in ((0, 4096), (1, 2048)):
+        run = mod.run_dir(root, "fetch_pick_and_place", "ppo", seed)
+        for metric in ("time/sps", "train/gripper_cells", "train/unkept"):
+            (run / "csv" / "scalars" / metric).parent.mkdir(parents=True, exist_ok=True)
+            (run / "csv" / "scalars" / f"{metric}.csv").write_text(f"2048,1.0\n{last},2.0\n")
+        (run / "config.json").write_text(json.dumps({"seed": seed}))
+    argv = ["export", "--env", "fetch_pick_and_place", "--methods", "ppo", "--frames", "4096"]
+    copied = mod.main([*argv, "--root", str(root), "--export", str(dest)])
+    assert list(copied) == ["ppo/seed0"]
+    kept = mod.run_dir(dest, "fetch_pick_and_place", "ppo", 0)
+    assert (kept / "csv" / "scalars" / "train" / "gripper_cells.csv").read_text() == "2048,1.0\n4096,2.0\n"
+    assert not (kept / "csv" / "scalars" / "train" / "unkept.csv").exists()
+    assert json.loads((kept / "config.json").read_text()) == {"seed": 0}
+    assert not mod.run_dir(dest, "fetch_pick_and_place", "ppo", 1).exists()  # 2048 frames: not finished
+
+
 def test_aggregate_names_the_settings_the_arms_do_not_share(tmp_path):
     """An arm run at another batch size (8 envs x 128 beside 16 x 128: twice the updates
     per frame) is reported, in the aggregate and under the table; the keys that make an arm
