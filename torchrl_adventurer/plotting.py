@@ -320,8 +320,8 @@ def load_run(run_dir: str | Path):
     saved = json.loads((run_dir / "config.json").read_text())
     values = {f.name: saved[f.name] for f in dataclasses.fields(PPOConfig) if f.name in saved}
     if values.get("memory_probability") != "auto":
-        # a fixed share never reads the rule; runs from before e9cab01 recorded the then-default new_states
-        # beside one, which the config now refuses as a rule without its adaptive share
+        # a fixed share never reads the rule; older runs recorded the then-default new_states beside one,
+        # which the config now refuses as a rule without its adaptive share
         values.pop("memory_share_rule", None)
     cfg = PPOConfig(**values)
     ckpt = load_checkpoint(run_dir / "checkpoint.pt")
