@@ -12,8 +12,10 @@ of uniform-random actions (env seeds ``SEED`` + i, none of them a seed the grid 
 on) are played once, and each state is scored with the estimator's raw novelty B(s). A state is
 *moved* when the object is more than 2 cm from where its episode started it
 (:data:`torchrl_adventurer.metrics.OBJECT_MOVED`); on HandManipulateBlock, whose fingers push the
-block that far in every episode, when the block has turned past a quarter turn from its start
-(:data:`torchrl_adventurer.metrics.OBJECT_TURNED`). Per run:
+block that far in every episode, when the block has turned from its start past ``--threshold``
+radians: a quarter turn (:data:`torchrl_adventurer.metrics.OBJECT_TURNED`, the grid's test) by
+default, which random play's states pass too rarely to measure (none of 25,600 states of 256
+episodes), so the Hand's probe takes an eighth, ``--threshold 0.785``. Per run:
 
 - ``auc``: the probability that a moved state scores above an unmoved one (ties count a half;
   0.5: the bonus does not tell them apart, 1: every moved state is more novel);
@@ -40,10 +42,11 @@ import torch
 SEED = 40_000
 
 
-def probe_states(env_name: str, episodes: int, seed: int = SEED) -> dict[str, np.ndarray]:
+def probe_states(env_name: str, episodes: int, seed: int = SEED, threshold: float | None = None) -> dict:
     """``episodes`` episodes of uniform-random actions on ``env_name``, episode i from env seed
     ``seed + i``: every state's observation (as the grid's envs give it), how far the object is
-    from its start (Fetch: metres; Hand: the block's turn, radians) and whether that counts as moved."""
+    from its start (Fetch: metres; Hand: the block's turn, radians) and whether that is past
+    ``threshold`` (by default the grid's: 2 cm on Fetch, a quarter turn on Hand)."""
     from torchrl_adventurer.envs.robotics import make_robotics_gym, rotation_angle
     from torchrl_adventurer.metrics import OBJECT_MOVED, OBJECT_TURNED
 
@@ -64,13 +67,14 @@ def probe_states(env_name: str, episodes: int, seed: int = SEED) -> dict[str, np
                 away.append(rotation_angle(achieved[3:7].astype(np.float64), start[3:7].astype(np.float64)))
             obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
             done = terminated or truncated
-    fetch = env.fetch
+    level = threshold if threshold is not None else OBJECT_MOVED if env.fetch else float(OBJECT_TURNED)
     env.close()
     away_arr = np.asarray(away)
     return {
         "observation": np.stack(obs_list).astype(np.float32),
         "away": away_arr,
-        "moved": away_arr > (OBJECT_MOVED if fetch else float(OBJECT_TURNED)),
+        "moved": away_arr > level,
+        "threshold": level,
     }
 
 
@@ -109,6 +113,13 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--methods", nargs="+", default=["ppo_rnd", "adventurer"])
     p.add_argument("--episodes", type=int, default=256)
     p.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        help="how far from its start a state's object counts as moved (Fetch: metres, default 0.02; "
+        "Hand: radians of turn, default a quarter turn)",
+    )
+    p.add_argument(
         "--frames", type=int, default=1_000_000, help="read only the runs whose checkpoint has this many frames"
     )
     p.add_argument("--json", default=None)
@@ -117,14 +128,21 @@ def main(argv: list[str] | None = None) -> dict:
         p.error(f"--episodes must be positive, got {args.episodes}")
     from torchrl_adventurer.plotting import finished_estimators
 
-    probe = probe_states(args.env, args.episodes)
+    if args.threshold is not None and args.threshold <= 0:
+        p.error(f"--threshold must be positive, got {args.threshold}")
+    probe = probe_states(args.env, args.episodes, threshold=args.threshold)
     if not probe["moved"].any() or probe["moved"].all():
-        p.error(f"{args.episodes} episodes of random play gave no states of one kind (moved/unmoved): play more")
+        kind = "moved" if not probe["moved"].any() else "unmoved"
+        p.error(
+            f"{args.episodes} episodes of random play gave no {kind} state: play more episodes or move "
+            "--threshold (on Hand random play rarely turns the block a quarter turn: --threshold 0.785, an eighth)"
+        )
     res: dict = {
         "env": args.env,
         "episodes": args.episodes,
         "env_seeds": [SEED, SEED + args.episodes - 1],
         "states": int(len(probe["moved"])),
+        "threshold": probe["threshold"],
         "moved_states": int(probe["moved"].sum()),
         "methods": {},
     }

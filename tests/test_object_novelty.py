@@ -65,6 +65,17 @@ def test_the_probe_measures_the_object_as_the_grids_metrics_do(env_name, episode
     np.testing.assert_array_equal(probe["moved"], probe["away"] > (OBJECT_MOVED if fetch else float(OBJECT_TURNED)))
     if fetch:
         assert probe["moved"].any()
+        lower = mod.probe_states(env_name, episodes, threshold=0.01)  # the same states, another threshold
+        np.testing.assert_array_equal(lower["away"], probe["away"])
+        np.testing.assert_array_equal(lower["moved"], probe["away"] > 0.01)
+        assert lower["threshold"] == 0.01 and probe["threshold"] == OBJECT_MOVED
+
+
+def test_a_probe_without_moved_states_names_the_fix(capsys):
+    mod = _bench()
+    with pytest.raises(SystemExit):
+        mod.main(["--episodes", "2", "--threshold", "10", "--methods", "adventurer"])  # no object goes 10 m
+    assert "gave no moved state: play more episodes or move --threshold" in capsys.readouterr().err
 
 
 def test_a_fetch_runs_estimator_is_read_from_its_checkpoint(tmp_path, capsys):
