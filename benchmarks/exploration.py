@@ -484,6 +484,13 @@ def _frames_done(run: Path) -> int:
     return int(rows[-1, 0]) if len(rows) else 0
 
 
+def _finished(run: Path, frames: int) -> bool:
+    """Whether ``run`` logged ``frames`` frames and the whole budget of its own config (``total_frames``)."""
+    cfg = run / "config.json"
+    budget = json.loads(cfg.read_text()).get("total_frames", 0) if cfg.is_file() else None
+    return budget is not None and _frames_done(run) >= max(frames, budget)
+
+
 def metric_windows(root: Path, env: str, methods: list[str], seeds: list[int], metric: str, window: int) -> dict:
     """``metric`` of each run of ``methods`` x ``seeds`` under ``root / env`` as the mean of its logged
     batches in each ``window``-frame window (:func:`torchrl_adventurer.plotting.window_means`, keyed by
@@ -704,7 +711,7 @@ def main(argv: list[str] | None = None) -> dict:
             f"{m}/{r.name}": str(export_run(r, Path(args.export) / folder / m / r.name, args.env))
             for m in args.methods
             for r in sorted((root / folder / m).glob("seed*"))
-            if _frames_done(r) >= args.frames
+            if _finished(r, args.frames)
         }
         print(json.dumps(copied, indent=2))
         return copied

@@ -348,15 +348,19 @@ def test_export_copies_the_finished_runs_again_with_what_export_keeps(tmp_path):
         for metric in ("time/sps", "train/gripper_cells", "train/unkept"):
             (run / "csv" / "scalars" / metric).parent.mkdir(parents=True, exist_ok=True)
             (run / "csv" / "scalars" / f"{metric}.csv").write_text(f"2048,1.0\n{last},2.0\n")
-        (run / "config.json").write_text(json.dumps({"seed": seed}))
+        (run / "config.json").write_text(json.dumps({"seed": seed, "total_frames": 4096}))
     argv = ["export", "--env", "fetch_pick_and_place", "--methods", "ppo", "--frames", "4096"]
     copied = mod.main([*argv, "--root", str(root), "--export", str(dest)])
     assert list(copied) == ["ppo/seed0"]
     kept = mod.run_dir(dest, "fetch_pick_and_place", "ppo", 0)
     assert (kept / "csv" / "scalars" / "train" / "gripper_cells.csv").read_text() == "2048,1.0\n4096,2.0\n"
     assert not (kept / "csv" / "scalars" / "train" / "unkept.csv").exists()
-    assert json.loads((kept / "config.json").read_text()) == {"seed": 0}
+    assert json.loads((kept / "config.json").read_text()) == {"seed": 0, "total_frames": 4096}
     assert not mod.run_dir(dest, "fetch_pick_and_place", "ppo", 1).exists()  # 2048 frames: not finished
+    # a low --frames does not export a run short of its own budget
+    assert list(mod.main([*argv[:-1], "1024", "--root", str(root), "--export", str(tmp_path / "again")])) == [
+        "ppo/seed0"
+    ]
 
 
 def test_aggregate_names_the_settings_the_arms_do_not_share(tmp_path):
