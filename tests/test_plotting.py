@@ -157,6 +157,19 @@ def test_seeds_of_an_arm_share_one_curve_their_mean(tmp_path, saved_figures):
     assert len(colours) == 2 * 2 + 1 and len(set(colours)) == 2 and len(dict(colours)) == 2
 
 
+def test_the_band_stays_within_what_the_seeds_logged(tmp_path, saved_figures):
+    # a rate where two seeds sit at 1.0 and one below: mean + std is above 1, which no seed logged
+    frames = [1000, 2000]
+    seeds = [[0.0, 1.0], [1.0, 1.0], [1.0, 0.5]]
+    runs = [_fake_run(tmp_path / f"ppo{i}", frames, v, novelty="none") for i, v in enumerate(seeds)]
+    plot_runs(runs, tmp_path / "c.png", metrics=("train/binned_cells",), points=2)
+    ax = saved_figures[0][0].axes[0]
+    band = ax.collections[0].get_paths()[0].vertices[:, 1]
+    ys = np.array(seeds)
+    assert (ys.mean(0) + ys.std(0)).max() > 1.0  # the unclipped band would leave [0, 1]
+    assert band.max() == pytest.approx(1.0) and band.min() == pytest.approx((ys.mean(0) - ys.std(0)).min())
+
+
 def test_more_than_ten_arms_still_get_a_colour_each(tmp_path, saved_figures):
     """matplotlib's colour cycle has 10 colours: the 11th arm of a grid would take the first arm's."""
     frames = [1000, 2000]

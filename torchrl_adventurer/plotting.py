@@ -186,7 +186,9 @@ def plot_runs(
 ) -> Path:
     """Mean and std band over the runs (seeds) sharing a label (env, estimator,
     resettable or not, random policy), one panel per metric (``columns`` per
-    row), up to ``max_frames`` if given."""
+    row), up to ``max_frames`` if given. The band is clipped to the seeds'
+    lowest and highest value at each point, so that it never claims a value
+    no seed logged (a success rate's band stays within [0, 1])."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -215,11 +217,13 @@ def plot_runs(
             grid = np.linspace(lo, hi, points) if hi > lo else np.array([lo])
             ys = np.stack([np.interp(grid, c[:, 0], c[:, 1]) for c in curves])
             mean, std = ys.mean(0), ys.std(0)
+            # the band clipped to what the seeds span at each point: a rate's band never leaves [0, 1]
+            band_lo, band_hi = np.maximum(mean - std, ys.min(0)), np.minimum(mean + std, ys.max(0))
             # a long label on two lines, so that a panel's legend stays within the panel
             text = "\n".join(textwrap.wrap(f"{label} (n={len(curves)})", 80))
             ax.plot(grid, mean, label=text, color=colours[label])
-            ax.fill_between(grid, mean - std, mean + std, alpha=0.25, color=colours[label])
-            drawn.append(np.stack([mean - std, mean + std]))
+            ax.fill_between(grid, band_lo, band_hi, alpha=0.25, color=colours[label])
+            drawn.append(np.stack([band_lo, band_hi]))
         ax.set_xlabel("frames")
         ax.set_title(metric)
         ylim = spike_free_ylim(drawn)
