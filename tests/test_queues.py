@@ -75,3 +75,11 @@ def test_every_cell_of_a_committed_queue_is_one_a_lane_can_run(queue):
     found = {cell: problem(cell, exploration) for cell in cells(queue)}
     assert found, f"{queue.name} has no cells"
     assert {c: p for c, p in found.items() if p} == {}
+
+
+@pytest.mark.parametrize("queue", QUEUES, ids=[q.name for q in QUEUES])
+def test_no_committed_queue_names_a_cell_twice(queue):
+    # two lanes pop the two copies and run the same cell at once, into one run folder: their checkpoints
+    # collide (seen: one lane's rename of checkpoint.pt.tmp failed under the other's)
+    seen = cells(queue)
+    assert sorted({c for c in seen if seen.count(c) > 1}) == []
