@@ -25,7 +25,7 @@
 # runs, logs and stop files, and the exported cells. To resume a grid in the tree it started from (after a reboot killed the lanes, say), name that tree:
 # RUN_GRID_TREE=/tmp/grid_tree.XXXX bash scripts/run_grid.sh "..." "..." (it is then kept at the end). A lane keeps the
 # cell it runs in runs/grid/running_A (or running_B) until the cell ends, and takes that cell first when it starts again,
-# so a killed lane loses no cell of its queue.
+# so a killed lane loses no cell of its queue. A cell the other lane is running is skipped (a queue that names it twice).
 set -euo pipefail
 # Linux puts each session's processes in one scheduling group (autogroup) and shares the CPU fairly between the
 # groups, whatever their processes' nice values: beside a shell's foreground work, lanes at nice 19 in a group of
@@ -88,7 +88,10 @@ lane() {
             list=("${list[@]:1}")
         fi
         [ -n "$cell" ] || break
-        echo "$cell" > "$root/running_$name"
+        if ! bash scripts/grid_queue.sh claim "$root" "$name" "$cell" 2>> "$root/lane_$name.log"; then
+            rm -f "$root/running_$name"  # the other lane runs this cell: this copy is dropped (logged as a skip)
+            continue
+        fi
         if [ "${cell%%:*}" = reference ]; then
             reference_cell "$name" "$cell"
             rm -f "$root/running_$name"

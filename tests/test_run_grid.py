@@ -35,6 +35,31 @@ def test_a_queue_gives_its_cells_in_order_each_once_also_to_two_lanes_at_once(tm
     assert missing.returncode == 2 and "none.txt does not exist" in missing.stderr
 
 
+def _claim(root: Path, lane: str, cell: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        ["bash", "scripts/grid_queue.sh", "claim", str(root), lane, cell], cwd=ROOT, capture_output=True, text=True
+    )
+
+
+def test_a_lane_does_not_claim_the_cell_the_other_lane_runs(tmp_path):
+    """A queue that named a cell twice once had both lanes run it into one folder at once (their checkpoint renames
+    collided). A lane claims its cell before it runs it; the claim is refused while another lane's running file
+    names that cell, and the lane drops its copy."""
+    cell, other = "fetch_pick_and_place:ppo:1:1000000", "fetch_pick_and_place:ppo:2:1000000"
+    assert _claim(tmp_path, "B", cell).returncode == 0
+    assert (tmp_path / "running_B").read_text() == cell + "\n"
+    refused = _claim(tmp_path, "A", cell)
+    assert refused.returncode == 1 and f"skip {cell}: lane B runs it" in refused.stderr
+    assert not (tmp_path / "running_A").exists()
+    assert _claim(tmp_path, "A", other).returncode == 0  # another cell is A's
+    assert _claim(tmp_path, "B", cell).returncode == 0  # a lane's own cell (resumed after a kill) stays its own
+    (tmp_path / "running_B").unlink()  # B's cell ended: A may take it
+    assert _claim(tmp_path, "A", cell).returncode == 0 and (tmp_path / "running_A").read_text() == cell + "\n"
+    missing = _claim(tmp_path / "none", "A", cell)
+    assert missing.returncode == 2 and "none does not exist" in missing.stderr
+    assert _claim(tmp_path, "A", "").returncode == 2
+
+
 def test_a_lane_on_a_queue_and_a_lane_on_a_list_each_run_and_export_their_cells(tmp_path):
     """The script end to end, on two tiny random-policy cells: lane A takes its cell from a queue file, lane B
     from its list; each runs in a frozen worktree of HEAD and is exported; the worktree is removed afterwards.
