@@ -100,6 +100,9 @@ METHODS = {
     "ppo_rnd": ["novelty=rnd"],
     "adventurer": ["novelty=bigan"],
     "adventurer_reset": ["novelty=bigan", "resettable=true"],
+    # RND under the same premise, RND ranking the memory: the paper's HandManipulateBlock claim compares the two
+    # estimators "for both resettable and non-resettable conditions"
+    "ppo_rnd_reset": ["novelty=rnd", "resettable=true"],
     # Appendix A restores a memory state at every reset; on MiniGrid's fixed layout that arm never trains from
     # the env's own start (README). Half the resets from memory keeps half the episodes starting there.
     "adventurer_reset_half": ["novelty=bigan", "resettable=true", "memory_probability=0.5"],

@@ -17,6 +17,7 @@ LABELS = {  # what the curves call each arm (env / estimator / resettable, or th
     "ppo_rnd": "multiroom / ppo + rnd",
     "adventurer": "multiroom / ppo + bigan",
     "adventurer_reset": "multiroom / ppo + bigan / resettable",
+    "ppo_rnd_reset": "multiroom / ppo + rnd / resettable",
     "adventurer_reset_half": "multiroom / ppo + bigan / resettable, 0.5 of resets",
     "rnd_episodic": "multiroom / ppo + rnd x episodic",
     "adventurer_episodic": "multiroom / ppo + bigan x episodic",
